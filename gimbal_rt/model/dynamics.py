@@ -1,0 +1,71 @@
+"""The simulation-oriented Lagrange model B(q) qdd + C(q, qd) qd + F_v qd + g(q) = tau (Eq 2.4).
+
+Owns the numeric entry points to the generated expressions of ``_generated.py``: inertia tensor
+(Eq 2.6), Coriolis matrix from Christoffel symbols (Eq 2.14-2.15), gravity torque (Eq 2.16-2.18),
+forward dynamics (Eq 2.5), energies. Parameters are inputs (default: the shipped ones), so a
+changed mass needs no regeneration. Must not integrate or hold state (see integrator.py).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gimbal_rt.model import _generated as gen
+from gimbal_rt.model.params import GimbalParams, default_params
+
+__all__ = [
+    "coefficients", "mass_matrix", "coriolis_matrix", "gravity_torque", "forward_dynamics",
+    "potential_energy", "kinetic_energy",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@lru_cache(maxsize=16)
+def coefficients(params: GimbalParams | None = None) -> tuple[float, ...]:
+    """Parameter-only coefficients of the generated polynomials, computed once per parameter set."""
+    p = params if params is not None else default_params()
+    return tuple(float(x) for x in gen.coefficients(p.as_vector()))
+
+
+def _q(q: ArrayLike) -> tuple[float, float, float]:
+    a = np.asarray(q, dtype=float).reshape(3)
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+def mass_matrix(q: ArrayLike, params: GimbalParams | None = None) -> FloatArray:
+    """B(q), the 3x3 symmetric positive definite inertia tensor of Eq 2.6 (kg m^2)."""
+    b11, b12, b13, b22, b23, b33 = gen.mass_matrix(*_q(q), coefficients(params))
+    return np.array([[b11, b12, b13], [b12, b22, b23], [b13, b23, b33]])
+
+
+def coriolis_matrix(q: ArrayLike, qd: ArrayLike, params: GimbalParams | None = None) -> FloatArray:
+    """C(q, qd) of Eq 2.14-2.15 (Christoffel symbols of the first kind, Appendix A's sign)."""
+    return np.array(gen.coriolis_matrix(*_q(q), *_q(qd), coefficients(params))).reshape(3, 3)
+
+
+def gravity_torque(q: ArrayLike, params: GimbalParams | None = None) -> FloatArray:
+    """g(q) = dV/dq of Eq 2.16-2.18 (N m); g0 = [0, 0, g] with z0 pointing down."""
+    return np.array(gen.gravity(*_q(q), coefficients(params)))
+
+
+def potential_energy(q: ArrayLike, params: GimbalParams | None = None) -> float:
+    """V(q) = -sum m_i g0^T p_i (J), whose gradient is :func:`gravity_torque`."""
+    return float(gen.potential(*_q(q), coefficients(params))[0])
+
+
+def kinetic_energy(q: ArrayLike, qd: ArrayLike, params: GimbalParams | None = None) -> float:
+    """T = 1/2 qd^T B(q) qd (J)."""
+    v = np.asarray(qd, dtype=float)
+    return 0.5 * float(v @ mass_matrix(q, params) @ v)
+
+
+def forward_dynamics(
+    q: ArrayLike, qd: ArrayLike, tau: ArrayLike, params: GimbalParams | None = None
+) -> FloatArray:
+    """qdd = B(q)^-1 [tau - C(q, qd) qd - F_v qd - g(q)] (Eq 2.5)."""
+    p = params if params is not None else default_params()
+    return np.array(gen.forward_dynamics(*_q(q), *_q(qd), *_q(tau), coefficients(p), p.viscous))

@@ -1,0 +1,125 @@
+"""Time integration of the full model: the simulated plant behind the emulated drives.
+
+Owns :class:`Plant`, the one physics state of a simulation, advanced one control period at a
+time with the torque held constant over it (zero-order hold, as a drive applies its target
+torque from SYNC to SYNC). Must not know about sensors, buses or controllers.
+
+Scheme: classical Runge-Kutta 4 with ``substeps`` equal sub-steps per period (default 2, so
+h = 0.5 ms). Why: link 3's mechanical time constant is I3/f_v = 1.86 ms, the fastest mode of the
+plant (lambda = -536 1/s). RK4's amplification at lambda*h = -0.27 differs from exp(lambda*h) by
+about 1e-5 relative per step, and stays far inside its stability limit (|lambda h| < 2.78); with
+one 1 ms sub-step the error is 40 times larger (6e-4) and still converges, but the 1e-6 rad
+agreement with a tight ``solve_ivp`` reference after 1 s (tests/test_model_integrator.py) needs
+two. An implicit scheme buys nothing here: the plant is mildly stiff at most, and RK4 on the
+generated scalar code costs ~4 evaluations x 2 sub-steps per period (measured in tests/bench).
+The arithmetic is plain float code in a fixed order, so a run is bit-for-bit repeatable.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gimbal_rt.model import _generated as gen
+from gimbal_rt.model.dynamics import coefficients
+from gimbal_rt.model.params import GimbalParams, default_params
+
+__all__ = ["Plant"]
+
+
+class Plant:
+    """The gimbal's true state (q, qd), advanced by :meth:`step` one period ``dt`` at a time.
+
+    ``q``, ``qd`` are numpy views updated in place after every step (read them, don't write
+    them); ``t`` is the simulated time and ``k`` the number of steps taken.
+    """
+
+    def __init__(
+        self,
+        params: GimbalParams | None = None,
+        q0: ArrayLike = (0.0, 0.0, 0.0),
+        qd0: ArrayLike = (0.0, 0.0, 0.0),
+        dt: float = 1e-3,
+        substeps: int = 2,
+    ) -> None:
+        if not dt > 0.0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.params = params if params is not None else default_params()
+        self._k = coefficients(self.params)
+        self._fv = self.params.viscous
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.q = np.zeros(3)
+        self.qd = np.zeros(3)
+        self.k = 0
+        self.reset(q0, qd0)
+
+    def reset(self, q0: ArrayLike, qd0: ArrayLike = (0.0, 0.0, 0.0)) -> None:
+        q = np.asarray(q0, dtype=float).reshape(3)
+        qd = np.asarray(qd0, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            raise ValueError("initial state must be finite")
+        self._s = [float(q[0]), float(q[1]), float(q[2]), float(qd[0]), float(qd[1]), float(qd[2])]
+        self.q[:] = q
+        self.qd[:] = qd
+        self.k = 0
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    @property
+    def state(self) -> tuple[float, float, float, float, float, float]:
+        """(q1, q2, q3, qd1, qd2, qd3) as Python floats."""
+        s = self._s
+        return (s[0], s[1], s[2], s[3], s[4], s[5])
+
+    def step(self, tau: ArrayLike) -> None:
+        """Advance one period with ``tau`` (N m, 3 values) held constant."""
+        t1, t2, t3 = float(tau[0]), float(tau[1]), float(tau[2])  # type: ignore[index]
+        f = gen.forward_dynamics
+        k, fv = self._k, self._fv
+        h = self.dt / self.substeps
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        q1, q2, q3, v1, v2, v3 = self._s
+        for _ in range(self.substeps):
+            a1, a2, a3 = f(q1, q2, q3, v1, v2, v3, t1, t2, t3, k, fv)
+            b1, b2, b3 = f(q1 + h2 * v1, q2 + h2 * v2, q3 + h2 * v3,
+                           v1 + h2 * a1, v2 + h2 * a2, v3 + h2 * a3, t1, t2, t3, k, fv)
+            w1, w2, w3 = v1 + h2 * a1, v2 + h2 * a2, v3 + h2 * a3
+            c1, c2, c3 = f(q1 + h2 * w1, q2 + h2 * w2, q3 + h2 * w3,
+                           v1 + h2 * b1, v2 + h2 * b2, v3 + h2 * b3, t1, t2, t3, k, fv)
+            x1, x2, x3 = v1 + h2 * b1, v2 + h2 * b2, v3 + h2 * b3
+            y1, y2, y3 = v1 + h * c1, v2 + h * c2, v3 + h * c3
+            d1, d2, d3 = f(q1 + h * x1, q2 + h * x2, q3 + h * x3, y1, y2, y3, t1, t2, t3, k, fv)
+            q1 += h6 * (v1 + 2.0 * w1 + 2.0 * x1 + y1)
+            q2 += h6 * (v2 + 2.0 * w2 + 2.0 * x2 + y2)
+            q3 += h6 * (v3 + 2.0 * w3 + 2.0 * x3 + y3)
+            v1 += h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            v2 += h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+            v3 += h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+        self._s = [q1, q2, q3, v1, v2, v3]
+        q, qd = self.q, self.qd
+        q[0] = q1
+        q[1] = q2
+        q[2] = q3
+        qd[0] = v1
+        qd[1] = v2
+        qd[2] = v3
+        self.k += 1
+
+
+def rhs(params: GimbalParams | None = None) -> object:
+    """The first-order ODE x' = f(t, x, tau) for scipy's solve_ivp (reference integrations)."""
+    p = params if params is not None else default_params()
+    k = coefficients(p)
+
+    def f(_t: float, x: NDArray[np.float64], tau: NDArray[np.float64]) -> list[float]:
+        a = gen.forward_dynamics(*(float(v) for v in x), float(tau[0]), float(tau[1]),
+                                 float(tau[2]), k, p.viscous)
+        return [float(x[3]), float(x[4]), float(x[5]), a[0], a[1], a[2]]
+
+    return f
