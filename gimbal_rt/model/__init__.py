@@ -17,7 +17,13 @@ from gimbal_rt.model.dynamics import (
 )
 from gimbal_rt.model.integrator import Plant
 from gimbal_rt.model.kinematics import R_WORLD_0, forward_kinematics, optical_axis
-from gimbal_rt.model.params import GimbalParams, LinkParams, ParamsError, default_params, load_params
+from gimbal_rt.model.params import (
+    GimbalParams,
+    LinkParams,
+    ParamsError,
+    default_params,
+    load_params,
+)
 
 __all__ = [
     "ControlModel", "GimbalParams", "LinkParams", "ParamsError", "Plant", "R_WORLD_0",

@@ -184,3 +184,72 @@ def forward_dynamics(q1, q2, q3, qd1, qd2, qd3, t1, t2, t3, k, fv):
     return ((a11 * r1 + a12 * r2 + a13 * r3) * inv,
             (a12 * r1 + a22 * r2 + a23 * r3) * inv,
             (a13 * r1 + a23 * r2 + a33 * r3) * inv)
+
+
+def make_forward_dynamics(k, fv):
+    (k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15, k16, k17, k18, k19, k20, k21, k22, k23, k24, k25, k26, k27, k28, k29,) = k
+    def forward_dynamics_bound(q1, q2, q3, qd1, qd2, qd3, t1, t2, t3):
+        s1 = sin(q1); c1 = cos(q1); s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
+        x0 = s2**2
+        x1 = c2*s2
+        x2 = s3**2
+        x3 = k0*x2
+        x4 = c3*k4
+        x5 = c3*s3
+        x6 = k1*x5
+        x7 = k3*s3
+        x8 = x3 + x6
+        x9 = c3*k8
+        x10 = k7*s3
+        x11 = k1*x2
+        x12 = k0*x5
+        x13 = c3*k7
+        x14 = k8*s3
+        x15 = k1*qd3
+        x16 = qd1*x15
+        x17 = qd1*qd2
+        x18 = qd2*qd3
+        x19 = c2*x18
+        x20 = qd2**2
+        x21 = c2*x20
+        x22 = s2*x20
+        x23 = x1*x17
+        x24 = qd1*qd3
+        x25 = k23*x5
+        x26 = x24*x25
+        x27 = k22*x5
+        x28 = qd3**2
+        x29 = c2*x28
+        x30 = k22*x2
+        x31 = x24*x30
+        x32 = x0*x17
+        x33 = k23*x2
+        x34 = x1*x24
+        x35 = s2*s3
+        x36 = c3*s2
+        x37 = qd1**2
+        x38 = c2*k29
+        x39 = k4*x36
+        x40 = k3*x35
+        x41 = c2*x27
+        x42 = x0*x37
+        x43 = x1*x37
+        x44 = c2*x33
+        x45 = k13*x37
+        o0 = k2*x0 + k5*x1 + k6 - x0*x3 - x0*x6 + x1*x4 - x1*x7 + x8
+        o1 = -c2*k10 + c2*x11 - c2*x12 + k9*s2 + s2*x10 + s2*x9
+        o2 = c2*x13 - c2*x14 + k11*s2
+        o3 = k12 - x8
+        o4 = x10 + x9
+        o5 = k11
+        o6 = -c3*k25*x32 - c3*k3*x34 + fv*qd1 + k10*x22 + k24*s3*x32 - k26*x32 + k27*x23 + k28*x19 - k4*s3*x34 + k5*x17 + k9*x21 - x0*x16 - x0*x26 + x0*x31 + x10*x21 - x10*x29 - x11*x22 + x12*x22 + x16 + x17*x4 - x17*x7 + x19*x27 + x19*x33 + x21*x9 - x23*x27 - x23*x33 + x26 - x29*x9 - x31
+        o7 = -c2*k20 + fv*qd2 - k14*x37 + k17*x35 - k18*x36 - k19*s2 - k2*x43 + k5*x42 - qd2*x15 + x13*x28 - x13*x37 - x14*x28 + x14*x37 - x18*x25 + x18*x30 - x24*x38 + x24*x39 - x24*x40 + x24*x41 + x24*x44 + x3*x43 + x4*x42 - x42*x7 + x43*x6
+        o8 = -c2*c3*k17 - c2*k18*s3 + fv*qd3 + k13*x20 + x0*x45 + x10*x43 - x11*x20 + x11*x37 - x11*x42 + x12*x20 - x12*x37 + x12*x42 + x17*x38 - x17*x39 + x17*x40 - x17*x41 - x17*x44 + x43*x9 - x45
+        r1 = t1 - o6; r2 = t2 - o7; r3 = t3 - o8
+        a11 = o3 * o5 - o4 * o4; a12 = o2 * o4 - o1 * o5; a13 = o1 * o4 - o2 * o3
+        a22 = o0 * o5 - o2 * o2; a23 = o1 * o2 - o0 * o4; a33 = o0 * o3 - o1 * o1
+        inv = 1.0 / (o0 * a11 + o1 * a12 + o2 * a13)
+        return ((a11 * r1 + a12 * r2 + a13 * r3) * inv,
+                (a12 * r1 + a22 * r2 + a23 * r3) * inv,
+                (a13 * r1 + a23 * r2 + a33 * r3) * inv)
+    return forward_dynamics_bound

@@ -16,6 +16,13 @@ How the bounds are found (a search that can be trusted, not a local optimiser's 
   checked at construction): a dense 1-D grid on each side of the partition plus polishing.
 - The means of Eq 3.4 are integrals of smooth periodic functions over the torus, for which the
   uniform grid (trapezoid rule) converges exponentially; 64 points per axis is exact to ~1e-12.
+
+Where the thesis is wrong: Eq 3.8 prints the constant qd2 term of theta_1 as 0.00694; it is
+0.000694. theta_1 = -b1 (f_v + 1/2 dB11/dq2 qd2 + ...), and the derivative of a periodic function
+has zero mean over q2: -0.0013887 cos^2 q2 + 0.000694 has, + 0.00694 has not (our theta_1 matches
+the corrected expression to 1e-6, tests/test_model_control.py). b2 = 52.5 in the thesis is the
+exact mean 52.63 rounded; its theta_2 coefficients (Eq 3.10) are 52.5 g2, which ours reproduce to
+four figures.
 """
 
 from __future__ import annotations
@@ -79,7 +86,8 @@ class ControlModel:
     """Per-link LPV plants x = [q_i, qd_i], xdot = [[0, 1], [theta_a, theta_b]] x + [0, b_i] tau_i.
 
     link 1: theta_a = 0, theta_b = theta_1 in [theta1_min, theta1_max];
-    link 2: theta_a = theta_2 in theta2_neg (q2 <= -0.1) or theta2_pos (q2 >= 0.1), theta_b = theta3;
+    link 2: theta_a = theta_2 in theta2_neg (q2 <= -0.1) or theta2_pos (q2 >= 0.1),
+    theta_b = theta3;
     link 3: theta_a = 0, theta_b = theta_link3 (LTI).
     """
 

@@ -57,7 +57,7 @@ def rotations() -> tuple[sp.Matrix, sp.Matrix, sp.Matrix]:
 
 
 def _reduce(expr: sp.Expr) -> sp.Expr:
-    """Canonical form of a trigonometric polynomial modulo s_i^2 + c_i^2 = 1 (c_i^2 -> 1 - s_i^2)."""
+    """Canonical form of a trigonometric polynomial modulo s_i^2 + c_i^2 = 1 (c^2 -> 1 - s^2)."""
     poly = sp.Poly(sp.expand(expr), *TRIG)
     out = sp.Integer(0)
     for monom, coeff in poly.terms():
@@ -229,6 +229,13 @@ def generate() -> str:
                   tail=[], ret="")
     lines = lines[:-3] + solve + ["", ""]
     out.extend([lines[0], trig, unpack] + lines[1:])
+    # The same function with the coefficients bound once in a closure, for the plant's inner
+    # loop: reading closure cells is cheaper than unpacking the tuple at every evaluation.
+    out += ["def make_forward_dynamics(k, fv):", unpack,
+            "    def forward_dynamics_bound(q1, q2, q3, qd1, qd2, qd3, t1, t2, t3):",
+            "    " + trig]
+    out += ["    " + line if line else line for line in lines[1:-2]]
+    out += ["    return forward_dynamics_bound", "", ""]
     text = "\n".join(out).rstrip() + "\n"
     # rotation03 takes no coefficients
     return text.replace("def rotation03(q1, q2, q3):\n" + trig + "\n" + unpack + "\n",

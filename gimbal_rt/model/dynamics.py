@@ -32,7 +32,9 @@ def coefficients(params: GimbalParams | None = None) -> tuple[float, ...]:
 
 
 def _q(q: ArrayLike) -> tuple[float, float, float]:
-    a = np.asarray(q, dtype=float).reshape(3)
+    a = q if isinstance(q, np.ndarray | list | tuple) else np.asarray(q, dtype=float)
+    if len(a) != 3:
+        raise ValueError(f"expected 3 joint values, got {len(a)}")
     return float(a[0]), float(a[1]), float(a[2])
 
 

@@ -17,6 +17,8 @@ The arithmetic is plain float code in a fixed order, so a run is bit-for-bit rep
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -47,8 +49,7 @@ class Plant:
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.params = params if params is not None else default_params()
-        self._k = coefficients(self.params)
-        self._fv = self.params.viscous
+        self._f = gen.make_forward_dynamics(coefficients(self.params), self.params.viscous)
         self.dt = float(dt)
         self.substeps = int(substeps)
         self.q = np.zeros(3)
@@ -76,25 +77,24 @@ class Plant:
         s = self._s
         return (s[0], s[1], s[2], s[3], s[4], s[5])
 
-    def step(self, tau: ArrayLike) -> None:
+    def step(self, tau: Sequence[float] | NDArray[np.float64]) -> None:
         """Advance one period with ``tau`` (N m, 3 values) held constant."""
-        t1, t2, t3 = float(tau[0]), float(tau[1]), float(tau[2])  # type: ignore[index]
-        f = gen.forward_dynamics
-        k, fv = self._k, self._fv
+        t1, t2, t3 = float(tau[0]), float(tau[1]), float(tau[2])
+        f = self._f
         h = self.dt / self.substeps
         h2 = 0.5 * h
         h6 = h / 6.0
         q1, q2, q3, v1, v2, v3 = self._s
         for _ in range(self.substeps):
-            a1, a2, a3 = f(q1, q2, q3, v1, v2, v3, t1, t2, t3, k, fv)
+            a1, a2, a3 = f(q1, q2, q3, v1, v2, v3, t1, t2, t3)
             b1, b2, b3 = f(q1 + h2 * v1, q2 + h2 * v2, q3 + h2 * v3,
-                           v1 + h2 * a1, v2 + h2 * a2, v3 + h2 * a3, t1, t2, t3, k, fv)
+                           v1 + h2 * a1, v2 + h2 * a2, v3 + h2 * a3, t1, t2, t3)
             w1, w2, w3 = v1 + h2 * a1, v2 + h2 * a2, v3 + h2 * a3
             c1, c2, c3 = f(q1 + h2 * w1, q2 + h2 * w2, q3 + h2 * w3,
-                           v1 + h2 * b1, v2 + h2 * b2, v3 + h2 * b3, t1, t2, t3, k, fv)
+                           v1 + h2 * b1, v2 + h2 * b2, v3 + h2 * b3, t1, t2, t3)
             x1, x2, x3 = v1 + h2 * b1, v2 + h2 * b2, v3 + h2 * b3
             y1, y2, y3 = v1 + h * c1, v2 + h * c2, v3 + h * c3
-            d1, d2, d3 = f(q1 + h * x1, q2 + h * x2, q3 + h * x3, y1, y2, y3, t1, t2, t3, k, fv)
+            d1, d2, d3 = f(q1 + h * x1, q2 + h * x2, q3 + h * x3, y1, y2, y3, t1, t2, t3)
             q1 += h6 * (v1 + 2.0 * w1 + 2.0 * x1 + y1)
             q2 += h6 * (v2 + 2.0 * w2 + 2.0 * x2 + y2)
             q3 += h6 * (v3 + 2.0 * w3 + 2.0 * x3 + y3)
@@ -112,7 +112,9 @@ class Plant:
         self.k += 1
 
 
-def rhs(params: GimbalParams | None = None) -> object:
+def rhs(
+    params: GimbalParams | None = None,
+) -> Callable[[float, NDArray[np.float64], NDArray[np.float64]], list[float]]:
     """The first-order ODE x' = f(t, x, tau) for scipy's solve_ivp (reference integrations)."""
     p = params if params is not None else default_params()
     k = coefficients(p)
