@@ -111,7 +111,8 @@ def write_report(result: dict[str, Any], out: Path) -> list[Path]:
     t = s["t"]
     files = []
     figures = [
-        ("fig2_3_sine_position.png", "q under sinusoidal torque (Fig 2.3)", s["sine_full"], 0, "rad"),
+        ("fig2_3_sine_position.png", "q under sinusoidal torque (Fig 2.3)", s["sine_full"], 0,
+         "rad"),
         ("fig2_4_sine_velocity.png", "qd under sinusoidal torque (Fig 2.4)", s["sine_full"], 3,
          "rad/s"),
         ("fig2_5_constant_velocity.png", "qd under constant torque (Fig 2.5)", s["const_full"], 3,
