@@ -63,7 +63,8 @@ def simulate(
             k4 = f(x + h * k3, tau)
             x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         out[i + 1] = x
-    return np.arange(n + 1) * dt, out
+    times: FloatArray = np.arange(n + 1, dtype=np.float64) * dt
+    return times, out
 
 
 def study(duration: float = 20.0) -> dict[str, Any]:
