@@ -49,7 +49,8 @@ _GROUPS = ("controller", "observer_full", "observer_position")
 class DesignSpec:
     """Everything the syntheses need besides the model.
 
-    ``controller``: links 1-3 (thesis Appendix B: ts = 3, 2, 1.5 s; the 5 degree cone on every link).
+    ``controller``: links 1-3 (thesis Appendix B: ts = 3, 2, 1.5 s; a 5 degree cone on every
+    link, so that no link overshoots).
     ``observer_full`` (C = I) and ``observer_position`` (C = [1 0]): Appendix C settling times.
     ``link2_polytope_cone_deg``: cone of the thesis' robust link-2 position observer over the
     whole theta_2 polytope (Appendix C line 188, 45 degrees), designed for comparison only.
@@ -75,7 +76,8 @@ def default_spec() -> DesignSpec:
     """The thesis' design targets (Appendix B and C), with the 5 degree cone on every link."""
     def loops(ts: tuple[float, float, float], cone: float, vmax: float) -> tuple[
             LoopSpec, LoopSpec, LoopSpec]:
-        return (LoopSpec(ts[0], cone, vmax), LoopSpec(ts[1], cone, vmax), LoopSpec(ts[2], cone, vmax))
+        return (LoopSpec(ts[0], cone, vmax), LoopSpec(ts[1], cone, vmax),
+                LoopSpec(ts[2], cone, vmax))
 
     return DesignSpec(
         controller=loops((3.0, 2.0, 1.5), 5.0, 1500.0),
@@ -102,7 +104,8 @@ def _loop(table: Any, where: str, base: LoopSpec) -> LoopSpec:
         raise SpecError(f"{where}: unknown key(s) {', '.join(unknown)}")
     ts = _num(table, "settling_time", where) if "settling_time" in table else base.settling_time
     cone = _num(table, "cone_deg", where) if "cone_deg" in table else base.cone_deg
-    vmax = _num(table, "max_pole_speed", where) if "max_pole_speed" in table else base.max_pole_speed
+    vmax = (_num(table, "max_pole_speed", where) if "max_pole_speed" in table
+            else base.max_pole_speed)
     if ts <= 0.0:
         raise SpecError(f"{where}.settling_time: must be > 0 s, got {ts}")
     if not 0.0 < cone < 90.0:
@@ -137,7 +140,8 @@ def spec_from_dict(data: dict[str, Any], source: str = "spec",
             raise SpecError(f"{source}.{g}: expected a table")
         bad = sorted(set(table) - set(_LINKS))
         if bad:
-            raise SpecError(f"{source}.{g}: unknown key(s) {', '.join(bad)} (expected link1..link3)")
+            raise SpecError(f"{source}.{g}: unknown key(s) {', '.join(bad)} "
+                            "(expected link1..link3)")
         new = tuple(_loop(table.get(name, {}), f"{g}.{name}", old[i])
                     for i, name in enumerate(_LINKS))
         groups[g] = (new[0], new[1], new[2])
