@@ -96,6 +96,8 @@ class DriveEmulator:
         self.frames_out = 0
         self.tx_hooks: list[Callable[[can.Message], None]] = []
         self._tau = [0.0, 0.0, 0.0]
+        #: True state (q1, q2, q3, qd1, qd2, qd3) at the last SYNC, when the sensors latched it.
+        self.latched: tuple[float, ...] = self.plant.state
         self._dispatch: dict[int, Callable[[bytes | bytearray], None]] = {}
         self.nodes: dict[int, DriveNode] = {}
         # The scaling objects describe the emulated hardware, so they follow the sensor model
@@ -133,6 +135,20 @@ class DriveEmulator:
         except (can.CanError, OSError) as exc:
             self.tx_errors += 1
             log.warning("drive emulator: send of 0x%03X failed: %s", msg.arbitration_id, exc)
+
+    def restart_physics(self) -> None:
+        """The gimbal back at the configured initial state, at time zero (k = 0).
+
+        A simulation holds the gimbal while the master brings the drives up (as a holding brake
+        would), so that scenario time 0 is the first cycle under control, whatever the length
+        of the start-up walk. The fault schedule and the seeded noise follow k again from 0.
+        """
+        cfg = self.config
+        self.plant.reset(cfg.q0, cfg.qd0)
+        self.sensors.reset(cfg.q0, cfg.qd0)
+        self.latched = self.plant.state
+        for i in range(3):
+            self._tau[i] = 0.0
 
     def cob_ids_changed(self) -> None:
         self._rebuild_dispatch()
@@ -252,6 +268,7 @@ class DriveEmulator:
         plant = self.plant
         sensors = self.sensors
         s = plant.state
+        self.latched = s
         sensors.sample(s[:3], s[3:], plant.k)
         pc, qm, qdm = sensors.position_counts, sensors.q_meas, sensors.qd_meas
         tau = self._tau

@@ -1,8 +1,6 @@
 """Thesis Table 4.2 through planner + controller (busless): the planner's closed-loop evidence.
 
-Each run is 50 s of simulated time (about 3 s of CPU). The feed-forward test uses the planner's
-FeedForward with the controller gains (the form that removes the I-PD lag) and starts the
-integrators at zero; if the runner already does both, the set-up below changes nothing.
+Each run is 50 s of simulated time (about 3 s of CPU).
 """
 
 from __future__ import annotations
@@ -11,8 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from gimbal_rt.planner import FeedForward
 
 sim = pytest.importorskip("gimbal_rt.sim.runner")
 scen = pytest.importorskip("gimbal_rt.sim.scenario")
@@ -24,12 +20,7 @@ def _run(name: str, planner: dict[str, Any] | None = None) -> dict[str, Any]:
     sc = scen.load_scenario(SCENARIOS / name)
     if planner:
         sc = scen.scenario_from_dict({**_toml(name), "planner": planner}, str(SCENARIOS / name))
-    r = sim.BuslessRunner(sc, record=False)
-    ff = r.feedforward
-    if ff is not None and getattr(ff, "gains", None) is None:
-        r.feedforward = FeedForward(r.params, r.gains.controller)
-        ipd = r.controller.ipd
-        ipd.xi1 = ipd.xi2 = ipd.xi3 = 0.0
+    r = sim.SimRunner(sc, record=False)
     summary: dict[str, Any] = r.run().summary
     return summary
 

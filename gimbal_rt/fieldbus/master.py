@@ -22,6 +22,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import can
+import numpy as np
+from numpy.typing import NDArray
 
 from protocol.bus import BusConfig, open_bus
 from protocol.busload import BusLoad, bus_load, format_load, pdo_frame_rates
@@ -355,7 +357,7 @@ class Cia402Master:
         self.missed += len(fresh) - sum(fresh)
         return self.q, self.qd
 
-    def send_torques(self, tau: Sequence[float]) -> None:
+    def send_torques(self, tau: Sequence[float] | NDArray[np.float64]) -> None:
         """RPDO1 to every node: its controlword + torque (N m -> per mille of 0x6076).
 
         Takes effect at the drives' next SYNC. A non-finite torque is sent as 0.

@@ -8,17 +8,14 @@ reference, which the controller may add to its I-PD output. Must not decide whet
 Why the model torque alone does not remove the lag (measured, Table 4.2 run: RMS pointing error
 8.11 deg without, 8.13 deg with): the I-PD law u = k_q q + k_qd q_dot + k_xi xi (Eq 3.14) feeds
 back the measured state, not the error, so along q = r its P and D terms still ask for
-k_q r + k_qd r_dot, which only the integrator can supply, late. Given the controller gains,
-:class:`FeedForward` also returns that part, tau_ff = model - (k_q r + k_qd r_dot), which
-makes q = r, xi = 0 an equilibrium of the loop: the same run then gives 0.015 deg. Link 2's
-gains are scheduled on the reference q2 with the controller's own rule (ControllerGains.k2_floats).
-A controller using the second form must start its integrators at zero (not at the bumpless
-gravity hold, which the model part already supplies).
+k_q r + k_qd r_dot, which only the integrator can supply, late. The controller therefore lets
+the reference into its P and D terms whenever it is given this feed-forward
+(gimbal_rt.control.ipd, reference weighting), which makes q = r, xi = 0 an equilibrium of the
+loop: the same run then gives 0.015 deg. That part belongs to the controller, which owns the
+gains and link 2's scheduling; this module only supplies the model torque.
 """
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -27,31 +24,22 @@ from gimbal_rt.model import _generated as gen
 from gimbal_rt.model.dynamics import coefficients
 from gimbal_rt.model.params import GimbalParams, default_params
 
-if TYPE_CHECKING:
-    from gimbal_rt.synthesis.gains import ControllerGains
-
 __all__ = ["FeedForward", "feedforward_torque"]
 
 
 class FeedForward:
     """tau_ff at a reference state; ``compute`` writes into ``out`` (3,) and allocates nothing
-    beyond Python floats. With ``gains`` it also cancels the I-PD's P and D terms at the
-    reference (see the module docstring)."""
+    beyond Python floats."""
 
-    def __init__(self, params: GimbalParams | None = None,
-                 gains: ControllerGains | None = None) -> None:
+    def __init__(self, params: GimbalParams | None = None) -> None:
         p = params if params is not None else default_params()
         self.params = p
-        self.gains = gains
         self._k = coefficients(p)
         self._fv = float(p.viscous)
-        if gains is not None:
-            self._k1 = (float(gains.k1[0]), float(gains.k1[1]))
-            self._k3 = (float(gains.k3[0]), float(gains.k3[1]))
 
     def compute(self, q: NDArray[np.float64], qd: NDArray[np.float64],
                 qdd: NDArray[np.float64], out: NDArray[np.float64]) -> None:
-        """out = B(q) qdd + C(q, qd) qd + F_v qd + g(q) (Eq 2.4) [- (k_q q + k_qd qd)], N m."""
+        """out = B(q) qdd + C(q, qd) qd + F_v qd + g(q) (Eq 2.4), N m."""
         q1, q2, q3 = float(q[0]), float(q[1]), float(q[2])
         w1, w2, w3 = float(qd[0]), float(qd[1]), float(qd[2])
         a1, a2, a3 = float(qdd[0]), float(qdd[1]), float(qdd[2])
@@ -63,12 +51,6 @@ class FeedForward:
         t1 = b11 * a1 + b12 * a2 + b13 * a3 + c11 * w1 + c12 * w2 + c13 * w3 + fv * w1 + g1
         t2 = b12 * a1 + b22 * a2 + b23 * a3 + c21 * w1 + c22 * w2 + c23 * w3 + fv * w2 + g2
         t3 = b13 * a1 + b23 * a2 + b33 * a3 + c31 * w1 + c32 * w2 + c33 * w3 + fv * w3 + g3
-        gains = self.gains
-        if gains is not None:
-            kq2, kd2, _ = gains.k2_floats(q2)
-            t1 -= self._k1[0] * q1 + self._k1[1] * w1
-            t2 -= kq2 * q2 + kd2 * w2
-            t3 -= self._k3[0] * q3 + self._k3[1] * w3
         out[0] = t1
         out[1] = t2
         out[2] = t3
@@ -77,7 +59,7 @@ class FeedForward:
 def feedforward_torque(q: ArrayLike, qd: ArrayLike, qdd: ArrayLike,
                        params: GimbalParams | None = None,
                        out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-    """Model part of :meth:`FeedForward.compute`, allocating (not for the cycle path)."""
+    """:meth:`FeedForward.compute`, allocating (not for the cycle path)."""
     res = out if out is not None else np.zeros(3)
     FeedForward(params).compute(np.asarray(q, dtype=float), np.asarray(qd, dtype=float),
                                 np.asarray(qdd, dtype=float), res)

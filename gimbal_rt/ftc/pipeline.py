@@ -1,0 +1,332 @@
+"""The final FTC scheme of the thesis (Fig 5.15), one axis at a time, at 1 kHz.
+
+Owns the wiring of virtual sensors, observers and fault estimators for the six sensors:
+
+    y_q, y_qd (faulty sensors)  --Eq 5.4-->  virtual sensors  yv_q = (y_q - f_q) / gamma_q,
+                                                              yv_qd = (y_qd - f_qd) / gamma_qd
+    observer C = I  (position path, Eq 5.19/5.26) <- u, yv_q, yv_qd   ->  q_hat (fault-free q)
+    observer C = [1 0] (velocity path, Section 5.3) <- u, q_hat        ->  qd_hat (fault-free qd)
+    estimator of the position sensor  <- (q_hat,  y_q)  -> gamma_q,  f_q
+    estimator of the velocity sensor  <- (qd_hat, y_qd) -> gamma_qd, f_qd
+    the controller closes its loop on q_hat and yv_qd.
+
+The velocity observer is fed with the fault-free q_hat, not with the position sensor, so that a
+position fault cannot leak into the velocity estimate (thesis 5.3). Must not compute torques and
+must not touch sensors or buses: it sees numbers.
+
+Timing (the fieldbus loop's, DESIGN.md): the sensors of SYNC k describe the state at t_k; the
+torque that acted over [t_{k-1}, t_k] is the one computed ``delay_cycles + 1`` cycles earlier,
+which the caller passes. Each observer is advanced over [t_{k-1}, t_k] (exact ZOH/FOH, see
+observer.py) and so gives the estimate at t_k, the instant of the measurements.
+
+Rates (the thesis ran the estimation at 100 Hz with lambda = 0.9, a memory of 10 samples =
+0.1 s): the estimators here run on block means of ``decimation`` = 10 cycles with lambda = 1 -
+decimation dt / memory = 0.9: the same 0.1 s memory, and the mean of 10 count-difference
+velocities is the 10 ms count difference, ten times less quantisation noise than one cycle's.
+The six estimators are phase-shifted (sensor j closes its block when k mod 10 = j), so each
+cycle runs at most one update and the cost per cycle stays flat. Regressor of the velocity
+sensor: the mean of qd_hat over the cycle ((qd_hat_{k-1} + qd_hat_k) / 2), which is what a
+count difference over that cycle measures.
+
+Start-up (thesis 5.2): the observers start at the first measurement; during ``grace`` seconds
+the estimators do not run and the controller is given the raw sensors, then the FTC takes over.
+
+Estimators (estimators.py): RLS with forgetting and an information floor (no wind-up without
+excitation), gated by the residual: an estimate moves only while a residual above
+``threshold_position`` / ``threshold_velocity`` says a sensor changed, and for ``hold`` seconds
+after the last one. The thresholds sit above the observers' model error in normal motion
+(link 1's observer uses the mean b1 = 10.8 where 1/B11 is 9.9 at q2 = 0: ~3 mrad at 0.8
+rad/s^2); a fault smaller than them is not corrected. An episode that ends near the healthy
+sensor declares it healthy (``snap_*``), so model errors do not pile up from fault to fault.
+
+Coasting: when the position sensor jumps away from the C = I observer's one-cycle prediction
+by more than ``threshold_position``, that observer runs on its model alone for ``coast``
+seconds, so that the jump does not leak into q_hat (the fault-free memory the estimator
+compares the sensor with) during the tens of milliseconds the estimator needs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+
+from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
+from gimbal_rt.ftc.observer import FullObserver, PositionObserver
+from gimbal_rt.synthesis.gains import ObserverGains
+
+__all__ = ["FtcConfig", "FtcAxis", "FtcPipeline", "ESTIMATORS"]
+
+ESTIMATORS = ("rls", "pinv")
+
+
+@dataclass(frozen=True)
+class FtcConfig:
+    """Configuration of the FTC pipeline (validated)."""
+
+    estimator: str = "rls"  # "rls" (thesis' final) | "pinv" (Eq 5.5, comparison)
+    compensate: bool = False  # the compensated virtual sensor of Eq 5.6-5.8 (comparison)
+    memory: float = 0.1  # s, T0 of Eq 5.9 for the position sensors (thesis: lambda 0.9, 100 Hz)
+    memory_velocity: float = 0.1  # s, T0 for the velocity sensors
+    decimation: int = 10  # cycles per estimator sample (block mean)
+    grace: float = 1.0  # s during which the FTC does not act (thesis 5.2)
+    excitation_position: float = 1e-3  # rad: spread of q_hat over the memory that excites gamma
+    excitation_velocity: float = 0.01  # rad/s: the same for qd_hat
+    threshold_position: float = 8e-3  # rad: residual that starts an estimation (fault evidence)
+    threshold_velocity: float = 0.03  # rad/s
+    hold: float = 1.0  # s an estimation goes on after the last residual above the threshold
+    reset_stiffness: float = 10.0  # gamma information at a fresh start, in floors
+    snap_position: float = 0.012  # rad: an episode ending with |f| below this and |gamma - 1|
+    #                              below residual_threshold declares the sensor healthy again
+    snap_velocity: float = 0.03  # rad/s: the same for the velocity sensors
+    coast: float = 0.3  # s the position observer runs on its model after the position sensor
+    #                     jumped away from it by more than threshold_position (0: never)
+    pinv_window: int = 10  # n of Eq 5.5
+    residual_threshold: float = 0.03  # Eq 5.8: |gamma - 1| below which the sensor is trusted
+    gamma_min: float = 0.1
+    gamma_max: float = 10.0
+    dt: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"ftc.estimator: expected one of {', '.join(ESTIMATORS)}, "
+                             f"got {self.estimator!r}")
+        if isinstance(self.decimation, bool) or not isinstance(self.decimation, int) or not (
+                1 <= self.decimation <= 1000):
+            raise ValueError(f"ftc.decimation: expected an integer in [1, 1000], "
+                             f"got {self.decimation!r}")
+        floats = [f.name for f in fields(self) if f.type in ("float", float)]
+        for name in floats:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(f"ftc.{name}: expected a finite number, got {v!r}")
+            if name in ("grace", "coast"):
+                if v < 0.0:
+                    raise ValueError(f"ftc.{name}: expected >= 0 s, got {v}")
+            elif v <= 0.0:
+                raise ValueError(f"ftc.{name}: expected > 0, got {v}")
+        for name in ("memory", "memory_velocity"):
+            if getattr(self, name) <= self.decimation * self.dt:
+                raise ValueError(f"ftc.{name}: must be longer than one estimator sample "
+                                 f"({self.decimation * self.dt} s), got {getattr(self, name)}")
+        if not 0.0 < self.gamma_min < 1.0 < self.gamma_max:
+            raise ValueError("ftc.gamma_min / gamma_max: expected 0 < gamma_min < 1 < gamma_max")
+        if isinstance(self.pinv_window, bool) or not isinstance(self.pinv_window, int) or (
+                self.pinv_window < 1):
+            raise ValueError(f"ftc.pinv_window: expected an integer >= 1, got "
+                             f"{self.pinv_window!r}")
+
+    def forgetting(self, velocity: bool = False) -> float:
+        """lambda per estimator sample for the memory T0 (Eq 5.9: T0 = 1 / (1 - lambda))."""
+        return 1.0 - 1.0 / self.memory_samples(velocity)
+
+    def memory_samples(self, velocity: bool = False) -> float:
+        return (self.memory_velocity if velocity else self.memory) / (self.decimation * self.dt)
+
+
+def _zero(_q: float) -> float:
+    return 0.0
+
+
+class FtcAxis:
+    """The FTC of one axis: two virtual sensors, two observers, two estimators.
+
+    After :meth:`step`: ``q_ctrl``, ``v_ctrl`` (what the controller uses), ``q_hat``,
+    ``qd_hat`` (fault-free estimates), ``yv_q``, ``yv_qd`` (virtual sensors) and the estimates
+    ``gamma_q``, ``offset_q``, ``gamma_qd``, ``offset_qd`` (properties of the estimators).
+    """
+
+    __slots__ = ("full", "pos", "est_q", "est_qd", "_grav_f", "_grav_p", "_dec", "_ph_q",
+                 "_ph_v", "_grace", "_comp", "_thr", "_dt", "k", "q_ctrl", "v_ctrl", "q_hat",
+                 "qd_hat", "yv_q", "yv_qd", "_coast_n", "_coast", "_above", "_thr_q", "_p",
+                 "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active")
+
+    def __init__(self, observers: ObserverGains, link: int, config: FtcConfig,
+                 gravity_accel: Callable[[float], float]) -> None:
+        ol = observers.link(link)
+        self.full = FullObserver(ol, config.dt)
+        self.pos = PositionObserver(ol, config.dt)
+        self._grav_f = gravity_accel if self.full.gravity_input else _zero
+        self._grav_p = gravity_accel if self.pos.gravity_input else _zero
+        bounds = (config.gamma_min, config.gamma_max)
+        if config.estimator == "rls":
+            hold = round(config.hold / (config.decimation * config.dt))
+            self.est_q: FaultRls | FaultPinv = FaultRls(
+                config.forgetting(False),
+                config.memory_samples(False) * config.excitation_position ** 2, 1e-9, bounds,
+                config.threshold_position, hold, config.reset_stiffness,
+                config.residual_threshold, config.snap_position)
+            self.est_qd: FaultRls | FaultPinv = FaultRls(
+                config.forgetting(True),
+                config.memory_samples(True) * config.excitation_velocity ** 2, 1e-9, bounds,
+                config.threshold_velocity, hold, config.reset_stiffness,
+                config.residual_threshold, config.snap_velocity)
+        else:
+            self.est_q = FaultPinv(config.pinv_window, bounds)
+            self.est_qd = FaultPinv(config.pinv_window, bounds)
+        self._dec = config.decimation
+        self._ph_q = (2 * (link - 1)) % config.decimation
+        self._ph_v = (2 * (link - 1) + 1) % config.decimation
+        self._grace = round(config.grace / config.dt)
+        self._comp = config.compensate
+        self._thr = config.residual_threshold
+        self._thr_q = config.threshold_position
+        self._coast_n = round(config.coast / config.dt)
+        self._coast = 0
+        self._above = False
+        self._dt = config.dt
+        self.k = 0
+        self.active = False
+        self.q_ctrl = self.v_ctrl = self.q_hat = self.qd_hat = self.yv_q = self.yv_qd = 0.0
+        # Previous cycle's inputs: yv_q, yv_qd, q_hat, qd_hat, grav_f, grav_p.
+        self._p = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        self._nq = self._nv = 0
+        self._sqx = self._sqy = self._svx = self._svy = 0.0
+
+    @property
+    def gamma_q(self) -> float:
+        return self.est_q.gamma
+
+    @property
+    def offset_q(self) -> float:
+        return self.est_q.offset
+
+    @property
+    def gamma_qd(self) -> float:
+        return self.est_qd.gamma
+
+    @property
+    def offset_qd(self) -> float:
+        return self.est_qd.offset
+
+    def reset(self) -> None:
+        """Forget everything: the next :meth:`step` starts the observers at its measurements."""
+        self.k = 0
+        self.active = False
+        self._coast = 0
+        self._above = False
+        self.est_q.reset()
+        self.est_qd.reset()
+        self._nq = self._nv = 0
+        self._sqx = self._sqy = self._svx = self._svy = 0.0
+
+    def step(self, yq: float, yv: float, u: float) -> None:
+        """One cycle with the sensors (y_q, y_qd) of SYNC k and the torque u over [k-1, k]."""
+        eq, ev = self.est_q, self.est_qd
+        # Virtual sensors (Eq 5.4) with the current estimates.
+        vq = (yq - eq.offset) / eq.gamma
+        vv = (yv - ev.offset) / ev.gamma
+        if self._comp:
+            # Eq 5.6-5.8: trust the sensor itself while |gamma - 1| is below the threshold.
+            if abs(eq.gamma - 1.0) <= self._thr:
+                vq = yq
+            if abs(ev.gamma - 1.0) <= self._thr:
+                vv = yv
+        k = self.k
+        p = self._p
+        gf = self._grav_f(vq)
+        full, pos = self.full, self.pos
+        if k == 0:
+            full.reset(vq, vv)
+            pos.reset(vq, vv)
+            qh, vh_prev = vq, vv
+            gp = self._grav_p(qh)
+        else:
+            if k >= self._grace and self._coast_n:
+                # Has the position sensor just jumped away from the observer's prediction?
+                # Then let the observer coast on its model while the estimator identifies
+                # the fault. On the rising edge only: a residual that stays large (or an
+                # observer error that grows slowly past the threshold) must not keep the
+                # observer away from its sensor for longer than one coast.
+                r = yq - eq.gamma * (full.q + full.v * self._dt) - eq.offset
+                above = r > self._thr_q or r < -self._thr_q
+                if above and not self._above:
+                    self._coast = self._coast_n
+                self._above = above
+            if self._coast > 0:
+                self._coast -= 1
+                full.coast(u, p[4], gf)
+            else:
+                full.step(u, p[4], gf, p[0], vq, p[1], vv)
+            qh = full.q
+            gp = self._grav_p(qh)
+            pos.step(u, p[5], gp, p[2], qh)
+            vh_prev = p[3]
+        vh = pos.v
+        p[0] = vq
+        p[1] = vv
+        p[2] = qh
+        p[3] = vh
+        p[4] = gf
+        p[5] = gp
+        self.yv_q = vq
+        self.yv_qd = vv
+        self.q_hat = qh
+        self.qd_hat = vh
+        self.k = k + 1
+        if k < self._grace:
+            self.q_ctrl = yq
+            self.v_ctrl = yv
+            return
+        self.active = True
+        self.q_ctrl = qh
+        self.v_ctrl = vv
+        # Block means for the estimators, each closed at its own phase (one update per cycle).
+        self._sqx += qh
+        self._sqy += yq
+        self._nq += 1
+        self._svx += 0.5 * (vh + vh_prev)
+        self._svy += yv
+        self._nv += 1
+        dec = self._dec
+        ph = k % dec
+        if ph == self._ph_q:
+            if self._nq == dec:
+                inv = 1.0 / dec
+                eq.update(self._sqx * inv, self._sqy * inv)
+            self._sqx = self._sqy = 0.0
+            self._nq = 0
+        if ph == self._ph_v:
+            if self._nv == dec:
+                inv = 1.0 / dec
+                ev.update(self._svx * inv, self._svy * inv)
+            self._svx = self._svy = 0.0
+            self._nv = 0
+
+
+class FtcPipeline:
+    """FTC of the three axes (thesis Fig 5.15)."""
+
+    __slots__ = ("config", "axes")
+
+    def __init__(self, observers: ObserverGains, config: FtcConfig | None = None,
+                 gravity_accel2: Callable[[float], float] | None = None) -> None:
+        self.config = config if config is not None else FtcConfig()
+        if gravity_accel2 is None:
+            from gimbal_rt.model import control_model
+
+            gravity_accel2 = control_model().gravity_accel2
+        self.axes = (FtcAxis(observers, 1, self.config, gravity_accel2),
+                     FtcAxis(observers, 2, self.config, gravity_accel2),
+                     FtcAxis(observers, 3, self.config, gravity_accel2))
+
+    def reset(self) -> None:
+        for a in self.axes:
+            a.reset()
+
+    def step(self, yq1: float, yq2: float, yq3: float, yv1: float, yv2: float, yv3: float,
+             u1: float, u2: float, u3: float) -> None:
+        a1, a2, a3 = self.axes
+        a1.step(yq1, yv1, u1)
+        a2.step(yq2, yv2, u2)
+        a3.step(yq3, yv3, u3)
+
+    def estimates(self) -> list[dict[str, float | int | str]]:
+        """Current (gamma, offset) of the six sensors, axis by axis."""
+        out: list[dict[str, float | int | str]] = []
+        for i, a in enumerate(self.axes):
+            out.append({"axis": i + 1, "sensor": "position", "gamma": a.est_q.gamma,
+                        "offset": a.est_q.offset})
+            out.append({"axis": i + 1, "sensor": "velocity", "gamma": a.est_qd.gamma,
+                        "offset": a.est_qd.offset})
+        return out

@@ -1,0 +1,179 @@
+"""The FTC scheme of thesis Fig 5.15 against the full model with the shipped scenarios:
+Table 5.1 (open-loop estimation), Tables 5.2-5.5 (closed loop, with / without FTC, fault-free),
+excitation and start-up behaviour (thesis 5.2, Fig 5.20)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gimbal_rt.sim.record import CycleRecord
+from gimbal_rt.sim.runner import SimRunner
+from gimbal_rt.sim.scenario import load_scenario, scenario_from_dict
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+# Table 5.1: (start, end, gamma, f) of each 10 s interval.
+TABLE_5_1 = [(0, 10, 1.0, 0.0), (10, 20, 1.0, 0.0), (20, 30, 0.6, 0.0), (30, 40, 1.0, 0.0),
+             (40, 50, 1.0, 0.3), (50, 60, 1.0, 0.0)]
+
+
+@pytest.fixture(scope="module")
+def table_5_1() -> CycleRecord:
+    rec = SimRunner(load_scenario(SCENARIOS / "table-5-1-open-loop.toml")).run().record
+    assert rec is not None
+    return rec
+
+
+def _settle_time(t: np.ndarray, g: np.ndarray, f: np.ndarray, t0: float, t1: float,
+                 gt: float, ft: float, tol: float) -> float:
+    """Time after t0 from which (g, f) stay within tol of (gt, ft) until t1."""
+    sel = (t >= t0) & (t < t1)
+    bad = np.nonzero((np.abs(g[sel] - gt) > tol) | (np.abs(f[sel] - ft) > tol))[0]
+    return 0.0 if len(bad) == 0 else float(t[sel][bad[-1]] - t0 + 1e-3)
+
+
+@pytest.mark.parametrize("sensor, axis", [("position", 1), ("position", 2), ("position", 3),
+                                          ("velocity", 2), ("velocity", 3)])
+def test_table_5_1_estimates_converge_within_half_a_second(table_5_1: CycleRecord, sensor: str,
+                                                           axis: int) -> None:
+    rec = table_5_1
+    i = axis - 1
+    g = (rec.gamma_q if sensor == "position" else rec.gamma_qd)[:, i]
+    f = (rec.offset_q if sensor == "position" else rec.offset_qd)[:, i]
+    for t0, t1, gt, ft in TABLE_5_1:
+        assert _settle_time(rec.t, g, f, t0, t1, gt, ft, 0.02) <= 0.5, (t0, gt, ft)
+
+
+def test_table_5_1_link1_velocity_limited_by_the_observer_model(table_5_1: CycleRecord) -> None:
+    """Link 1's velocity regressor is the observer's model velocity with b1 = mean 1/B11 =
+    10.8 where the true 1/B11 is 9.9 (q2 = 0): its estimates get there but only to ~0.06."""
+    rec = table_5_1
+    for t0, t1, gt, ft in TABLE_5_1:
+        sel = (rec.t >= t0 + 0.5) & (rec.t < t1)
+        assert np.max(np.abs(rec.gamma_qd[sel, 0] - gt)) <= 0.08
+        assert np.max(np.abs(rec.offset_qd[sel, 0] - ft)) <= 0.04
+
+
+def test_table_5_1_no_false_alarm_in_fault_free_stretches(table_5_1: CycleRecord) -> None:
+    rec = table_5_1
+    for t0, t1 in ((0, 20), (30, 40), (50, 60)):
+        sel = (rec.t >= t0 + 0.5) & (rec.t < t1)
+        assert np.max(np.abs(rec.gamma_q[sel] - 1.0)) <= 0.03
+        assert np.max(np.abs(rec.offset_q[sel, 1:])) <= 0.01
+        # Link 1: its observer's model error (b1, see above) leaves ~10 mrad while the
+        # estimator re-checks the sensor after a fault, until it declares it healthy.
+        assert np.max(np.abs(rec.offset_q[sel, 0])) <= 0.015
+        for i in (1, 2):
+            assert np.max(np.abs(rec.gamma_qd[sel, i] - 1.0)) <= 0.03
+            assert np.max(np.abs(rec.offset_qd[sel, i])) <= 0.01
+    # Before any fault nothing moved at all, and after a fault the sensors are found healthy
+    # again: exactly nominal by the end of the stretch.
+    assert np.all(rec.gamma_q[rec.t < 20] == 1.0) and np.all(rec.offset_qd[rec.t < 20] == 0.0)
+    end = rec.t >= 59.0
+    assert np.all(rec.gamma_q[end] == 1.0) and np.all(rec.offset_q[end] == 0.0)
+
+
+@pytest.fixture(scope="module")
+def tables_5_2_5_5() -> dict[str, dict[str, object]]:
+    out = {}
+    for name in ("faultfree", "ftc", "noftc"):
+        sc = load_scenario(SCENARIOS / f"tables-5-2-5-5-{name}.toml")
+        out[name] = SimRunner(sc, record=False).run().summary
+    return out
+
+
+def test_tables_5_2_5_5_ftc_keeps_pointing_and_without_it_is_worse(
+        tables_5_2_5_5: dict[str, dict[str, object]]) -> None:
+    rms = {k: v["pointing_error_deg"]["rms"] for k, v in tables_5_2_5_5.items()}  # type: ignore
+    assert rms["ftc"] <= 1.25 * rms["faultfree"]
+    assert rms["noftc"] >= 1.5 * rms["faultfree"]
+    # The estimates at the end match the last interval (40-45 s) of the tables. Position
+    # sensors closely; velocity gains need acceleration, and these slow sines have at most
+    # 0.09 rad/s^2: the offset takes what gamma cannot (exact at the current velocity).
+    want = {(1, "position"): (0.8, 0.2, 0.02), (1, "velocity"): (0.9, 0.15, 0.15),
+            (2, "position"): (0.9, 0.15, 0.02), (2, "velocity"): (0.8, 0.2, 0.05)}
+    for s in tables_5_2_5_5["ftc"]["ftc"]["sensors"]:  # type: ignore[index]
+        if (s["axis"], s["sensor"]) in want:
+            g, f, tol = want[(s["axis"], s["sensor"])]
+            assert (s["gamma_injected"], s["offset_injected"]) == (g, f)
+            assert s["gamma"] == pytest.approx(g, abs=tol)
+            assert s["offset"] == pytest.approx(f, abs=tol)
+        else:
+            assert (s["gamma"], s["offset"]) == (1.0, 0.0)
+
+
+def _base(**extra: object) -> dict[str, object]:
+    return {"duration": 8.0, "seed": 4, "controller": {"mode": "lpv-ftc"}, **extra}
+
+
+def test_at_rest_nothing_is_invented_and_a_jump_is_still_caught() -> None:
+    """Thesis Fig 5.20: link 2 does not move, so gamma cannot be identified. Fault-free: the
+    estimates stay nominal. With an offset fault on q2 at rest: the offset is taken, gamma
+    holds, the camera stays where it was."""
+    rest = SimRunner(scenario_from_dict(_base(initial={"q": [0.3, 0.5, 0.2]},
+                                                  setpoint=[{"at": 0.0,
+                                                             "q": [0.3, 0.5, 0.2]}]))).run()
+    for s in rest.summary["ftc"]["sensors"]:
+        assert (s["gamma"], s["offset"]) == (1.0, 0.0)
+    faulty = SimRunner(scenario_from_dict(_base(
+        initial={"q": [0.3, 0.5, 0.2]}, setpoint=[{"at": 0.0, "q": [0.3, 0.5, 0.2]}],
+        fault=[{"axis": 2, "sensor": "position", "start": 3.0, "offset": 0.2}]))).run()
+    q2 = [s for s in faulty.summary["ftc"]["sensors"] if s["axis"] == 2][0]
+    assert q2["gamma"] == pytest.approx(1.0, abs=0.02)
+    assert q2["gamma"] * 0.5 + q2["offset"] == pytest.approx(0.7, abs=3e-3)
+    rec = faulty.record
+    assert rec is not None
+    assert np.max(np.abs(rec.q[:, 1] - 0.5)) < 5e-3  # the true link 2 hardly moved
+
+
+def test_start_up_grace_period() -> None:
+    """Thesis 5.2: the observer starts away from the truth (here the gimbal moves at start),
+    and during the grace period the FTC does not act: no estimate, the loop on the raw
+    sensors. Afterwards a fault is caught as usual."""
+    from gimbal_rt.control.controller import GimbalController
+
+    sc = scenario_from_dict(_base(
+        duration=3.0, initial={"q": [0.2, 0.0, 0.0], "qd": [0.5, 0.0, 0.0]},
+        ftc={"grace": 1.0}, sine=[{"axis": 1, "amplitude": 0.3, "period": 4.0}],
+        fault=[{"axis": 1, "sensor": "position", "start": 1.5, "offset": 0.1}]))
+    runner = SimRunner(sc)
+    seen: list[tuple[float, float]] = []
+    ctrl = runner.controller
+    assert isinstance(ctrl, GimbalController)
+    runner.hook = lambda row: seen.append((ctrl.q_used[0], row[5]))  # used vs q_meas[0]
+    rec = runner.run().record
+    assert rec is not None
+    grace = rec.t < 1.0
+    assert np.all(rec.offset_q[grace] == 0.0) and np.all(rec.gamma_qd[grace] == 1.0)
+    assert all(u == m for u, m in seen[:1000])  # raw sensor in the loop during the grace
+    assert any(u != m for u, m in seen[1000:])  # q_hat afterwards
+    assert rec.offset_q[-1, 0] == pytest.approx(0.1, abs=0.01)
+
+
+def test_open_loop_mode_does_not_let_faults_move_the_gimbal() -> None:
+    sc = load_scenario(SCENARIOS / "table-5-1-open-loop.toml")
+    short = dataclasses.replace(sc, duration=25.0)
+    with_faults = SimRunner(short, record=False).run().summary
+    without = SimRunner(dataclasses.replace(short, faults=()), record=False).run().summary
+    assert with_faults["pointing_error_deg"] == without["pointing_error_deg"]
+
+
+def test_thesis_alternatives_only_compare() -> None:
+    """Why RLS is the default (thesis 5.1): on the Tables 5.2-5.5 run the Eq 5.5 pseudo-
+    inverse loses the pointing (it wanders whenever an axis slows down) with or without the
+    compensated sensor (Eq 5.6-5.8), and on top of RLS the compensation buys nothing."""
+    sc = load_scenario(SCENARIOS / "tables-5-2-5-5-ftc.toml")
+    rms = {}
+    for name, kw in (("rls", {}), ("rls+comp", {"compensate": True}),
+                     ("pinv", {"estimator": "pinv"}),
+                     ("pinv+comp", {"estimator": "pinv", "compensate": True})):
+        ctrl = dataclasses.replace(sc.controller,
+                                   ftc=dataclasses.replace(sc.controller.ftc, **kw))
+        s = SimRunner(dataclasses.replace(sc, controller=ctrl), record=False).run().summary
+        rms[name] = s["pointing_error_deg"]["rms"]
+    assert min(rms["pinv"], rms["pinv+comp"]) > 1.4 * rms["rls"]
+    assert rms["rls+comp"] >= 0.99 * rms["rls"]

@@ -1,0 +1,120 @@
+"""Fault estimators (thesis Eq 5.3-5.5, 5.9): RLS with forgetting, floor and residual gate,
+against the Eq 5.5 pseudo-inverse it replaced."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
+
+LAM = 0.9  # thesis: lambda = 0.9 at 100 Hz
+T0 = 1.0 / (1.0 - LAM)
+
+
+def _rls(threshold: float = 5e-3, hold: int = 100) -> FaultRls:
+    return FaultRls(LAM, T0 * 1e-3**2, 1e-9, (0.1, 10.0), threshold, hold, 10.0)
+
+
+def _moving(n: int, rng: np.random.Generator, noise: float = 5e-6) -> tuple[np.ndarray,
+                                                                              np.ndarray]:
+    t = np.arange(n) * 0.01
+    x = 0.5 * np.sin(2.0 * np.pi * t / 5.0)  # a sinusoid sampled at 100 Hz
+    return x, rng.normal(0.0, noise, n)
+
+
+@pytest.mark.parametrize("gamma, f", [(0.6, 0.0), (1.0, 0.3), (0.8, 0.2), (1.3, -0.1)])
+def test_rls_identifies_a_fault_within_half_a_second_while_moving(gamma: float, f: float) -> None:
+    rng = np.random.default_rng(1)
+    x, n = _moving(400, rng)
+    est = _rls()
+    for k in range(100):  # 1 s healthy
+        est.update(x[k], x[k] + n[k])
+    assert (est.gamma, est.offset) == (1.0, 0.0)  # no evidence, nothing moved
+    for k in range(100, 400):
+        est.update(x[k], gamma * x[k] + f + n[k])
+        if k == 150:  # 0.5 s after the change
+            assert est.gamma == pytest.approx(gamma, abs=0.02)
+            assert est.offset == pytest.approx(f, abs=0.02)
+    assert est.gamma == pytest.approx(gamma, abs=2e-3)
+    assert est.offset == pytest.approx(f, abs=2e-3)
+
+
+def test_without_excitation_the_estimate_holds_and_invents_nothing() -> None:
+    # With the gate (default): exactly nominal after 30 s at rest. With the floor alone, the
+    # noise on the regressor only biases gamma slightly; compare the plain RLS below.
+    for threshold, tol in ((5e-3, 1e-12), (0.0, 0.05)):
+        rng = np.random.default_rng(2)
+        est = _rls(threshold)
+        for _ in range(3000):  # 30 s at rest at x = 0.4, noise on the estimate and sensor
+            est.update(0.4 + rng.normal(0.0, 1e-5), 0.4 + rng.normal(0.0, 2e-5))
+        assert est.gamma == pytest.approx(1.0, abs=tol)
+        assert est.gamma * 0.4 + est.offset == pytest.approx(0.4, abs=1e-4)
+
+
+def test_plain_rls_winds_up_without_excitation() -> None:
+    """What the floor prevents: the same RLS with a vanishing floor wanders along
+    gamma x0 + f = y0 (thesis Fig 5.20)."""
+    rng = np.random.default_rng(2)
+    est = FaultRls(LAM, 1e-12, 1e-12, (0.1, 10.0), 0.0, 10**9, 1.0)
+    for _ in range(3000):
+        est.update(0.4 + rng.normal(0.0, 1e-5), 0.4 + rng.normal(0.0, 2e-5))
+    assert abs(est.gamma - 1.0) > 0.3
+
+
+def test_a_jump_at_rest_is_taken_as_an_offset_and_gamma_holds() -> None:
+    est = _rls()
+    for _ in range(100):
+        est.update(0.4, 0.4)
+    for _ in range(50):
+        est.update(0.4, 0.4 + 0.3)  # offset fault while the axis does not move
+    # At rest gamma cannot be told from f; the reading is explained where it is (exact for
+    # the virtual sensor at this position) and gamma is not invented.
+    assert est.gamma == pytest.approx(1.0, abs=0.01)
+    assert est.gamma * 0.4 + est.offset == pytest.approx(0.7, abs=1e-4)
+
+
+def test_gate_holds_below_threshold_and_stops_after_hold() -> None:
+    est = _rls(threshold=5e-3, hold=20)
+    rng = np.random.default_rng(3)
+    x, n = _moving(600, rng)
+    for k in range(600):
+        y = x[k] + 2e-3 + n[k]  # a 2 mrad bias: below the threshold, never acted on
+        est.update(x[k], y)
+    assert (est.gamma, est.offset, est.updates) == (1.0, 0.0, 0)
+    est.update(x[0], x[0] + 0.1)  # evidence: starts an episode (this sample is left out)
+    assert est.active and est.updates == 0
+    for k in range(1, 200):
+        est.update(x[k], x[k] + 0.1)
+    assert not est.active  # 20 samples after the last large residual
+    assert est.updates <= 40
+
+
+def test_pinv_wanders_without_excitation_where_rls_holds() -> None:
+    """The thesis' first estimator (Eq 5.5, n = 10): exact while moving, but at rest its
+    minimum-norm solution gives gamma = x0 y0 / (x0^2 + 1), a false alarm."""
+    rng = np.random.default_rng(4)
+    x, n = _moving(300, rng)
+    p = FaultPinv(10)
+    for k in range(300):
+        p.update(x[k], 0.7 * x[k] + n[k])
+    assert p.gamma == pytest.approx(0.7, abs=0.01)
+    p = FaultPinv(10)
+    for _ in range(300):
+        p.update(0.4, 0.4)
+    assert p.gamma == pytest.approx(0.4 * 0.4 / (0.4**2 + 1.0), abs=1e-9)
+    assert abs(p.gamma - 1.0) > 0.5
+
+
+def test_bad_parameters_are_refused() -> None:
+    with pytest.raises(ValueError, match="forgetting"):
+        FaultRls(1.0, 1e-5)
+    with pytest.raises(ValueError, match="floor"):
+        FaultRls(0.9, 0.0)
+    with pytest.raises(ValueError, match="gamma bounds"):
+        FaultRls(0.9, 1e-5, gamma_bounds=(1.5, 2.0))
+    with pytest.raises(ValueError, match="window"):
+        FaultPinv(0)
+    assert math.isfinite(FaultRls(0.9, 1e-5).gamma)

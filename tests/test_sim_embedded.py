@@ -1,0 +1,81 @@
+"""``gimbal-rt sim`` over the fieldbus: master + emulated drives on a python-can virtual bus.
+
+The same scenario through the bus and without it must tell the same story: the bus adds only
+per-mille torque quantisation (8.3 mN m) and the count <-> SI scaling the master reads from
+the drives' dictionaries; timing (one cycle of delay) is the same by construction.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gimbal_rt.cli import main
+from gimbal_rt.model import default_params
+from gimbal_rt.sim.hardware import embedded_hardware
+from gimbal_rt.sim.runner import SimRunner
+from gimbal_rt.sim.scenario import scenario_from_dict
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def _run(doc: dict[str, Any], bus: bool) -> Any:
+    sc = scenario_from_dict(doc)
+    hw = embedded_hardware(sc, default_params()) if bus else None
+    try:
+        return SimRunner(sc, hardware=hw).run()
+    finally:
+        if hw is not None:
+            hw.close()
+
+
+def test_embedded_bus_matches_the_busless_loop() -> None:
+    doc = {"duration": 2.0, "seed": 2, "controller": {"mode": "lpv"},
+           "setpoint": [{"at": 0.0, "q": [0.5, -0.4, 0.3]}]}
+    none, bus = _run(doc, False), _run(doc, True)
+    q_none, q_bus = none.record.q, bus.record.q
+    assert np.abs(q_none[-1] - [0.5, -0.4, 0.3]).max() < 0.2  # it really moved
+    # Same trajectory up to the torque quantum: 8.3 mN m is 4.5 rad/s^2 on link 3, which
+    # leaves ~2e-4 rad there and ~3e-5 rad on links 1 and 2.
+    assert np.abs(q_none - q_bus).max() < 1e-3
+    assert bus.summary["bus"] == "fieldbus" and none.summary["bus"] == "none"
+    assert bus.summary["fieldbus"]["missed_tpdo"] == 0
+    # Torques really went through the per-mille quantisation of 0x6071 (not a bypass).
+    assert not np.array_equal(q_none, q_bus)
+
+
+def test_faults_injected_in_the_drives_reach_the_ftc_through_the_bus() -> None:
+    doc = {"duration": 6.0, "seed": 4, "controller": {"mode": "lpv-ftc"},
+           "sine": [{"axis": 1, "amplitude": 0.5, "period": 4.0}],
+           "fault": [{"axis": 1, "sensor": "position", "start": 3.0, "gain": 0.7}]}
+    res = _run(doc, True)
+    gamma_q1 = res.record.gamma_q[:, 0]
+    t = res.record.t
+    assert np.all(np.abs(gamma_q1[t < 2.9] - 1.0) < 0.03)
+    assert abs(gamma_q1[-1] - 0.7) < 0.03
+
+
+def test_cli_over_a_named_virtual_channel(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sim", str(SCENARIOS / "fig-3-8-steps.toml"), "-i", "virtual", "-c",
+                 "gimbal-test-cli"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "61.7" in out  # the master's start-up bus-load table (SYNC-driven share, %)
+    assert '"bus": "fieldbus"' in out
+
+
+def test_cli_refuses_contradictory_bus_options(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", str(SCENARIOS / "fig-3-8-steps.toml"), "--bus", "none", "-i",
+                 "virtual"]) == 2
+    assert "either --bus none or a bus" in capsys.readouterr().err
+
+
+def test_drive_pid_over_the_bus_is_refused_clearly(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    p = tmp_path / "pid.toml"
+    p.write_text('duration = 1.0\n[controller]\nmode = "drive-pid"\n')
+    assert main(["sim", str(p)]) == 2
+    assert "busless model only" in capsys.readouterr().err
