@@ -24,7 +24,7 @@ bench: $(STAMP)
 	$(BIN)/python -m pytest -q tests/bench --benchmark-only --benchmark-columns=min,median,mean,max,rounds
 
 demo: $(STAMP)
-	$(BIN)/gimbal-rt demo --out $(OUT)
+	$(BIN)/gimbal-rt demo --out $(OUT)/demo
 
 # Regenerates gimbal_rt/model/_generated.py from the Lagrange derivation (sympy).
 derive: $(STAMP)

@@ -1,31 +1,88 @@
 """``gimbal-rt demo``: the main job on the embedded default, for ``make demo``.
 
-Owns nothing but the choice of what the demo runs and telling where its output went. Must not
-implement any of the jobs it calls.
+Owns the choice of what the demo runs and telling where its output went: the thesis' flagship
+experiment (Table 4.2's pointing path with the sensor faults of Tables 5.2-5.5 and the FTC on)
+through the whole stack on the embedded fieldbus (master + three emulated CiA-402 drives on a
+python-can virtual bus), then the same path fault-free and with the faults but no FTC for
+comparison, and the open-loop model study. Must not implement any of the jobs it calls.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Any
 
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+MAIN = "table-4-2-faults-ftc.toml"
+COMPARE = ("table-4-2.toml", "table-4-2-faults-noftc.toml")
+
+
+def _run(path: Path, bus: bool) -> Any:
+    from gimbal_rt.model import default_params
+    from gimbal_rt.sim.hardware import embedded_hardware
+    from gimbal_rt.sim.runner import SimRunner
+    from gimbal_rt.sim.scenario import load_scenario
+
+    sc = load_scenario(path)
+    hw = embedded_hardware(sc, default_params()) if bus else None
+    try:
+        return SimRunner(sc, hardware=hw).run()
+    finally:
+        if hw is not None:
+            hw.close()
+
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from gimbal_rt.model import openloop
+    from gimbal_rt.sim.plots import plot_run
+    from gimbal_rt.sim.record import COLUMNS
+    from gimbal_rt.sim.summary import _json_default
 
     out = Path(args.out)
+    scenarios = Path(args.scenarios)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"running {MAIN} on the embedded fieldbus (3 emulated CiA-402 drives, virtual bus)")
+    main = _run(scenarios / MAIN, bus=True)
+    (out / "summary.json").write_text(json.dumps(main.summary, indent=2,
+                                                 default=_json_default) + "\n")
+    np.savez_compressed(out / "cycles.npz", data=main.record.data[:main.record.n],
+                        columns=np.array(COLUMNS))
+    files = plot_run(main.record, main.summary, out)
+    rows = [(MAIN, main.summary)]
+    for name in COMPARE:
+        rows.append((name, _run(scenarios / name, bus=True).summary))
     result = openloop.study(20.0)
-    files = openloop.write_report(result, out / "openloop")
-    numbers = result["numbers"]["link2_velocity_vs_full"]
-    print("open-loop study (thesis Fig 2.3-2.5, 3.1, 3.4): link 2 velocity vs the full model, "
-          f"decoupled RMS {numbers['decoupled']['rms_rad_s']:.4f} rad/s, "
-          f"simplified RMS {numbers['simplified']['rms_rad_s']:.4f} rad/s")
-    print(f"report: {files[0].parent.resolve()}")
+    openloop.write_report(result, out / "openloop")
+    print()
+    print(f"{'scenario':32s} {'pointing RMS':>13s} {'max':>9s} {'max |tau|':>10s} "
+          f"{'x real time':>12s}")
+    for name, s in rows:
+        pe = s["pointing_error_deg"]
+        tau = max(a["max_abs_torque_nm"] for a in s["axes"])
+        print(f"{name:32s} {pe['rms']:11.3f} deg {pe['max']:7.3f} deg {tau:8.2f} Nm "
+              f"{s['realtime_factor']:10.1f}x")
+    g = main.summary["goals"]
+    print("error at each arrive time (deg): "
+          + ", ".join(f"{x['error_deg_at_arrive']:.3f}" for x in g if x["accepted"]))
+    load = main.summary.get("fieldbus", {}).get("bus_load") or {}
+    if load:
+        print(f"bus load at 1 kHz, 1 Mbit/s: {load['cyclic_nominal_pct']:.1f} % nominal, "
+              f"{load['cyclic_worst_pct']:.1f} % worst case (SYNC + PDOs)")
+    print()
+    print(f"log (per-cycle record, numpy): {(out / 'cycles.npz').resolve()}")
+    print(f"summary: {(out / 'summary.json').resolve()}")
+    print(f"report: {', '.join(str(f.resolve()) for f in files)}")
+    print(f"open-loop model study: {(out / 'openloop').resolve()}")
     return 0
 
 
 def register(sub: Any) -> None:
     p = sub.add_parser("demo", help="run the main job on the embedded default (make demo)")
-    p.add_argument("--out", default="out", help="output folder (default out)")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--scenarios", default=str(SCENARIOS),
+                   help="folder of the shipped scenarios")
     p.set_defaults(func=run)

@@ -14,7 +14,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from gimbal_rt.model import _generated as gen
 
-__all__ = ["dh_rotation", "forward_kinematics", "optical_axis", "R_WORLD_0", "link_rotations"]
+__all__ = ["dh_rotation", "forward_kinematics", "optical_axis", "optical_axis_frame0",
+           "R_WORLD_0", "link_rotations"]
 
 FloatArray = NDArray[np.float64]
 
@@ -56,3 +57,13 @@ def forward_kinematics(q: ArrayLike) -> FloatArray:
 def optical_axis(q: ArrayLike) -> FloatArray:
     """Unit vector of the camera's optical axis (z3) in the world frame of Table 4.1."""
     return R_WORLD_0 @ forward_kinematics(q)[:, 2]
+
+
+def optical_axis_frame0(q1: float, q2: float, q3: float) -> tuple[float, float, float]:
+    """The optical axis z3 in frame 0 from floats, allocation-free (third column of Eq 2.3).
+
+    For per-cycle use (pointing metrics): angles between two axes are the same in frame 0 and
+    in the world frame, and this skips building arrays.
+    """
+    r = gen.rotation03(q1, q2, q3)
+    return r[2], r[5], r[8]

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from drive_emulator.sensors import GimbalSensors
 from gimbal_rt.model import GimbalParams
-from gimbal_rt.model import _generated as gen
+from gimbal_rt.model.kinematics import optical_axis_frame0
 from gimbal_rt.sim.record import COLUMNS
 from gimbal_rt.sim.scenario import DT, Scenario
 
@@ -34,10 +34,7 @@ _TAU = slice(_C["tau[0]"], _C["tau[0]"] + 3)
 _CYCLE = _C["cycle"]
 
 
-def _z3(q1: float, q2: float, q3: float) -> tuple[float, float, float]:
-    """Optical axis (z3) in frame 0 (thesis Eq 2.3, the model's generated rotation)."""
-    r = gen.rotation03(q1, q2, q3)
-    return r[2], r[5], r[8]
+_z3 = optical_axis_frame0
 
 
 class Metrics:
