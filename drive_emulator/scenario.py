@@ -9,13 +9,13 @@ required to be of the documented kind, so a typo in a top-level key still fails,
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from drive_emulator.emulator import EmulatorConfig
 from drive_emulator.sensors import SensorFault
+from gimbal_rt.model.params import read_toml
 
 __all__ = ["ScenarioError", "load_scenario", "config_from_scenario"]
 
@@ -35,13 +35,7 @@ def _num(where: str, v: Any) -> float:
 
 
 def load_scenario(path: Path) -> dict[str, Any]:
-    try:
-        with path.open("rb") as f:
-            data = tomllib.load(f)
-    except OSError as exc:
-        raise ScenarioError(f"cannot read scenario {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario {path}: {exc}") from None
+    data = read_toml(path, ScenarioError)
     unknown = sorted(set(data) - TOP_LEVEL)
     if unknown:
         raise ScenarioError(f"scenario {path}: unknown key {unknown[0]!r}")

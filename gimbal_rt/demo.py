@@ -19,19 +19,11 @@ MAIN = "table-4-2-faults-ftc.toml"
 COMPARE = ("table-4-2.toml", "table-4-2-faults-noftc.toml")
 
 
-def _run(path: Path, bus: bool) -> Any:
-    from gimbal_rt.model import default_params
-    from gimbal_rt.sim.hardware import embedded_hardware
-    from gimbal_rt.sim.runner import SimRunner
+def _run(path: Path) -> Any:
+    from gimbal_rt.sim.runner import run_scenario
     from gimbal_rt.sim.scenario import load_scenario
 
-    sc = load_scenario(path)
-    hw = embedded_hardware(sc, default_params()) if bus else None
-    try:
-        return SimRunner(sc, hardware=hw).run()
-    finally:
-        if hw is not None:
-            hw.close()
+    return run_scenario(load_scenario(path), bus=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     scenarios = Path(args.scenarios)
     out.mkdir(parents=True, exist_ok=True)
     print(f"running {MAIN} on the embedded fieldbus (3 emulated CiA-402 drives, virtual bus)")
-    main = _run(scenarios / MAIN, bus=True)
+    main = _run(scenarios / MAIN)
     (out / "summary.json").write_text(json.dumps(main.summary, indent=2,
                                                  default=_json_default) + "\n")
     np.savez_compressed(out / "cycles.npz", data=main.record.data[:main.record.n],
@@ -54,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     files = plot_run(main.record, main.summary, out)
     rows = [(MAIN, main.summary)]
     for name in COMPARE:
-        rows.append((name, _run(scenarios / name, bus=True).summary))
+        rows.append((name, _run(scenarios / name).summary))
     result = openloop.study(20.0)
     openloop.write_report(result, out / "openloop")
     print()

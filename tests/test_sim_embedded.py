@@ -14,22 +14,14 @@ import numpy as np
 import pytest
 
 from gimbal_rt.cli import main
-from gimbal_rt.model import default_params
-from gimbal_rt.sim.hardware import embedded_hardware
-from gimbal_rt.sim.runner import SimRunner
+from gimbal_rt.sim.runner import run_scenario
 from gimbal_rt.sim.scenario import scenario_from_dict
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
 def _run(doc: dict[str, Any], bus: bool) -> Any:
-    sc = scenario_from_dict(doc)
-    hw = embedded_hardware(sc, default_params()) if bus else None
-    try:
-        return SimRunner(sc, hardware=hw).run()
-    finally:
-        if hw is not None:
-            hw.close()
+    return run_scenario(scenario_from_dict(doc), bus=bus)
 
 
 def test_embedded_bus_matches_the_busless_loop() -> None:

@@ -225,12 +225,11 @@ def generate() -> str:
         "            (a12 * r1 + a22 * r2 + a23 * r3) * inv,",
         "            (a13 * r1 + a23 * r2 + a33 * r3) * inv)",
     ]
-    lines = _emit("forward_dynamics", "q1, q2, q3, qd1, qd2, qd3, t1, t2, t3, k, fv", b + h,
+    lines = _emit("forward_dynamics", "q1, q2, q3, qd1, qd2, qd3, t1, t2, t3", b + h,
                   tail=[], ret="")
     lines = lines[:-3] + solve + ["", ""]
-    out.extend([lines[0], trig, unpack] + lines[1:])
-    # The same function with the coefficients bound once in a closure, for the plant's inner
-    # loop: reading closure cells is cheaper than unpacking the tuple at every evaluation.
+    # The coefficients are bound once in a closure: reading closure cells is cheaper than
+    # unpacking the tuple at every evaluation (the plant makes eight per 1 ms step).
     out += ["def make_forward_dynamics(k, fv):", unpack,
             "    def forward_dynamics_bound(q1, q2, q3, qd1, qd2, qd3, t1, t2, t3):",
             "    " + trig]

@@ -8,6 +8,7 @@ changed mass needs no regeneration. Must not integrate or hold state (see integr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -18,10 +19,13 @@ from gimbal_rt.model.params import GimbalParams, default_params
 
 __all__ = [
     "coefficients", "mass_matrix", "coriolis_matrix", "gravity_torque", "forward_dynamics",
+    "forward_dynamics_scalar",
     "potential_energy", "kinetic_energy",
 ]
 
 FloatArray = NDArray[np.float64]
+ScalarDynamics = Callable[[float, float, float, float, float, float, float, float, float],
+                          tuple[float, float, float]]
 
 
 @lru_cache(maxsize=16)
@@ -65,9 +69,20 @@ def kinetic_energy(q: ArrayLike, qd: ArrayLike, params: GimbalParams | None = No
     return 0.5 * float(v @ mass_matrix(q, params) @ v)
 
 
+@lru_cache(maxsize=16)
+def forward_dynamics_scalar(params: GimbalParams | None = None) -> ScalarDynamics:
+    """The generated qdd = f(q1, q2, q3, qd1, qd2, qd3, t1, t2, t3) of ``params`` on floats.
+
+    The fast path (the plant integrates with it); its coefficients are bound once per
+    parameter set.
+    """
+    p = params if params is not None else default_params()
+    f: ScalarDynamics = gen.make_forward_dynamics(coefficients(p), p.viscous)
+    return f
+
+
 def forward_dynamics(
     q: ArrayLike, qd: ArrayLike, tau: ArrayLike, params: GimbalParams | None = None
 ) -> FloatArray:
     """qdd = B(q)^-1 [tau - C(q, qd) qd - F_v qd - g(q)] (Eq 2.5)."""
-    p = params if params is not None else default_params()
-    return np.array(gen.forward_dynamics(*_q(q), *_q(qd), *_q(tau), coefficients(p), p.viscous))
+    return np.array(forward_dynamics_scalar(params)(*_q(q), *_q(qd), *_q(tau)))

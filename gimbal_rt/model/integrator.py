@@ -22,8 +22,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gimbal_rt.model import _generated as gen
-from gimbal_rt.model.dynamics import coefficients
+from gimbal_rt.model.dynamics import forward_dynamics_scalar
 from gimbal_rt.model.params import GimbalParams, default_params
 
 __all__ = ["Plant"]
@@ -49,7 +48,7 @@ class Plant:
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.params = params if params is not None else default_params()
-        self._f = gen.make_forward_dynamics(coefficients(self.params), self.params.viscous)
+        self._f = forward_dynamics_scalar(self.params)
         self.dt = float(dt)
         self.substeps = int(substeps)
         self.q = np.zeros(3)
@@ -116,12 +115,11 @@ def rhs(
     params: GimbalParams | None = None,
 ) -> Callable[[float, NDArray[np.float64], NDArray[np.float64]], list[float]]:
     """The first-order ODE x' = f(t, x, tau) for scipy's solve_ivp (reference integrations)."""
-    p = params if params is not None else default_params()
-    k = coefficients(p)
+    fd = forward_dynamics_scalar(params)
 
     def f(_t: float, x: NDArray[np.float64], tau: NDArray[np.float64]) -> list[float]:
-        a = gen.forward_dynamics(*(float(v) for v in x), float(tau[0]), float(tau[1]),
-                                 float(tau[2]), k, p.viscous)
+        a = fd(float(x[0]), float(x[1]), float(x[2]), float(x[3]), float(x[4]), float(x[5]),
+               float(tau[0]), float(tau[1]), float(tau[2]))
         return [float(x[3]), float(x[4]), float(x[5]), a[0], a[1], a[2]]
 
     return f

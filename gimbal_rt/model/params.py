@@ -16,7 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-__all__ = ["LinkParams", "GimbalParams", "ParamsError", "load_params", "default_params"]
+__all__ = ["LinkParams", "GimbalParams", "ParamsError", "load_params", "default_params",
+           "read_toml"]
 
 
 class ParamsError(ValueError):
@@ -142,16 +143,26 @@ def params_from_dict(data: dict[str, Any], source: str = "params") -> GimbalPara
     )
 
 
-def load_params(path: str | Path) -> GimbalParams:
-    """Load and validate a parameter file; raises :class:`ParamsError` naming the bad key."""
+def read_toml(path: str | Path, error: type[ValueError]) -> dict[str, Any]:
+    """The parsed TOML document at ``path``; ``error`` (naming the file) if unreadable or bad.
+
+    Shared by every loader of the project's TOML files (parameters, design specs, gains,
+    scenarios), so they all fail the same clear way.
+    """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except OSError as exc:
-        raise ParamsError(f"{path}: cannot read ({exc.strerror})") from exc
+        raise error(f"{path}: cannot read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ParamsError(f"{path}: not valid TOML ({exc})") from exc
-    return params_from_dict(data, str(path))
+        raise error(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file") from None
+
+
+def load_params(path: str | Path) -> GimbalParams:
+    """Load and validate a parameter file; raises :class:`ParamsError` naming the bad key."""
+    return params_from_dict(read_toml(path, ParamsError), str(path))
 
 
 @lru_cache(maxsize=1)

@@ -36,9 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gimbal_rt.model import default_params
-    from gimbal_rt.sim.runner import SimRunner
-    from gimbal_rt.sim.scenario import ScenarioError, load_scenario
+    from gimbal_rt.sim.runner import run_scenario
+    from gimbal_rt.sim.scenario import load_scenario
     from gimbal_rt.sim.summary import _json_default, format_summary
 
     bus_given = args.interface is not None or args.channel is not None
@@ -48,23 +47,9 @@ def run(args: argparse.Namespace) -> int:
         # The MCAP writer plugs into SimRunner(hook=...) once it exists.
         raise ValueError("--out: MCAP logging is not yet available in this build")
     scenario = load_scenario(args.scenario)
-    hardware = None
-    if args.bus != "none" or bus_given:
-        if scenario.mode == "drive-pid":
-            raise ScenarioError(f"{scenario.source}: controller.mode \"drive-pid\" runs the "
-                                "drives' CSP cascade in the busless model only; the master "
-                                "drives CST (torque) today: use --bus none")
-        from gimbal_rt.sim.hardware import embedded_hardware
-
-        hardware = embedded_hardware(scenario, default_params(),
-                                     interface=args.interface or "virtual",
-                                     channel=args.channel, bitrate=args.bitrate, report=True)
-    try:
-        runner = SimRunner(scenario, realtime=bool(args.realtime), hardware=hardware)
-        result = runner.run()
-    finally:
-        if hardware is not None:
-            hardware.close()
+    result = run_scenario(scenario, bus=args.bus != "none" or bus_given,
+                          interface=args.interface or "virtual", channel=args.channel,
+                          bitrate=args.bitrate, report=True, realtime=bool(args.realtime))
     print(format_summary(result.summary))
     if args.summary is not None:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2,

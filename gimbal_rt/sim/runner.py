@@ -30,7 +30,7 @@ from gimbal_rt.sim.scenario import DT, Scenario, ScenarioError
 from gimbal_rt.sim.summary import Metrics
 from gimbal_rt.synthesis.gains import Gains, default_gains, load_gains
 
-__all__ = ["SimRunner", "SimResult", "Hook", "SimHardware"]
+__all__ = ["SimRunner", "SimResult", "Hook", "SimHardware", "run_scenario"]
 
 #: Called once per cycle with the row just recorded (values in record.COLUMNS order).
 Hook = Callable[[tuple[float, ...]], None]
@@ -302,3 +302,29 @@ class SimRunner:
         axis = optical_axis(np.asarray(state[:3]))
         c = float(np.dot(axis, target) / (np.linalg.norm(axis) * np.linalg.norm(target)))
         res["error_deg_at_arrive"] = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def run_scenario(scenario: Scenario, bus: bool = True, interface: str = "virtual",
+                 channel: str | None = None, bitrate: int | None = None, report: bool = False,
+                 **kwargs: Any) -> SimResult:
+    """Run ``scenario`` once: over the fieldbus (emulated drives on ``interface``/``channel``,
+    default an in-process virtual bus) or, with ``bus=False``, on the busless model.
+
+    ``kwargs`` go to :class:`SimRunner`; the bus and the drives are shut down however the run
+    ends. ``report``: print the master's start-up bus-load table.
+    """
+    hardware = None
+    if bus:
+        if scenario.mode == "drive-pid":
+            raise ScenarioError(f"{scenario.source}: controller.mode \"drive-pid\" runs the "
+                                "drives' CSP cascade in the busless model only; the master "
+                                "drives CST (torque) today: use --bus none")
+        from gimbal_rt.sim.hardware import embedded_hardware
+
+        hardware = embedded_hardware(scenario, default_params(), interface=interface,
+                                     channel=channel, bitrate=bitrate, report=report)
+    try:
+        return SimRunner(scenario, hardware=hardware, **kwargs).run()
+    finally:
+        if hardware is not None:
+            hardware.close()

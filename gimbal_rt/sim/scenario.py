@@ -24,7 +24,6 @@ Beyond DESIGN.md's keys (all optional, defaults in brackets):
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -34,6 +33,7 @@ from drive_emulator.sensors import SensorConfig, SensorFault
 from gimbal_rt.control.controller import ControllerConfig
 from gimbal_rt.control.ipd import FHA_MAX_TORQUE_NM, IpdConfig
 from gimbal_rt.ftc.pipeline import FtcConfig
+from gimbal_rt.model.params import read_toml
 
 __all__ = ["Scenario", "ScenarioError", "Setpoint", "Sine", "GoalEvent", "load_scenario",
            "scenario_from_dict", "MODES"]
@@ -384,13 +384,4 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "scenario") -> Sce
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{p}: not valid TOML ({exc})") from None
-    return scenario_from_dict(data, str(p))
+    return scenario_from_dict(read_toml(path, ScenarioError), str(path))

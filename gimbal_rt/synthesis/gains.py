@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gimbal_rt.model.params import read_toml
 from gimbal_rt.synthesis.spec import DesignSpec, SpecError, spec_from_dict, spec_to_dict
 
 if TYPE_CHECKING:
@@ -443,14 +444,7 @@ def load_gains(path: str | Path, params: GimbalParams | None = None) -> Gains:
     ``params_hash`` is not the hash of ``params`` (gains computed for another model), or whose
     ``control_model`` numbers differ from what the model code computes now.
     """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise GainsError(f"{path}: cannot read ({exc.strerror})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise GainsError(f"{path}: not valid TOML ({exc})") from exc
-    return _from_data(data, params, str(path))
+    return _from_data(read_toml(path, GainsError), params, str(path))
 
 
 def _from_data(data: dict[str, Any], params: GimbalParams | None, source: str) -> Gains:

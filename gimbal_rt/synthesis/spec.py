@@ -14,10 +14,11 @@ A pole region (thesis Eq 3.16, 3.20, 3.21) is the intersection of
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from gimbal_rt.model.params import read_toml
 
 __all__ = ["LoopSpec", "DesignSpec", "SpecError", "default_spec", "spec_from_dict", "load_spec",
            "spec_to_dict"]
@@ -175,11 +176,4 @@ def spec_to_dict(spec: DesignSpec) -> dict[str, Any]:
 
 def load_spec(path: str | Path) -> DesignSpec:
     """Load a spec TOML (keys as in :func:`spec_from_dict`, all optional)."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise SpecError(f"{path}: cannot read ({exc.strerror})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path}: not valid TOML ({exc})") from exc
-    return spec_from_dict(data, str(path))
+    return spec_from_dict(read_toml(path, SpecError), str(path))

@@ -5,13 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from gimbal_rt.model import Plant, forward_dynamics
-from gimbal_rt.model import _generated as gen
-from gimbal_rt.model.dynamics import coefficients
+from gimbal_rt.model.dynamics import forward_dynamics_scalar
 
 
 def test_bench_forward_dynamics_scalar(benchmark) -> None:  # type: ignore[no-untyped-def]
-    k = coefficients()
-    benchmark(gen.forward_dynamics, 0.1, -0.4, 0.7, 0.3, -0.2, 0.5, 0.5, 1.0, -0.2, k, 1.0)
+    benchmark(forward_dynamics_scalar(), 0.1, -0.4, 0.7, 0.3, -0.2, 0.5, 0.5, 1.0, -0.2)
 
 
 def test_bench_forward_dynamics_numpy_api(benchmark) -> None:  # type: ignore[no-untyped-def]
