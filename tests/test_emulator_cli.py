@@ -36,7 +36,7 @@ def test_runs_and_prints_the_bus_load() -> None:
     (["--nodes", "4"], "nodes must be distinct axis numbers"),
     (["--period", "0.5"], "period must be in"),
     (["-b", "5"], "bitrate"),
-    (["--scenario", "/nonexistent.toml"], "cannot read scenario"),
+    (["--scenario", "/nonexistent.toml"], "/nonexistent.toml: cannot read"),
 ])
 def test_bad_arguments_exit_2_naming_the_problem(args: list[str], words: str) -> None:
     r = _run(args)

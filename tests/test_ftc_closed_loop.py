@@ -37,7 +37,7 @@ def _settle_time(t: np.ndarray, g: np.ndarray, f: np.ndarray, t0: float, t1: flo
 
 
 @pytest.mark.parametrize("sensor, axis", [("position", 1), ("position", 2), ("position", 3),
-                                          ("velocity", 2), ("velocity", 3)])
+                                          ("velocity", 1), ("velocity", 2), ("velocity", 3)])
 def test_table_5_1_estimates_converge_within_half_a_second(table_5_1: CycleRecord, sensor: str,
                                                            axis: int) -> None:
     rec = table_5_1
@@ -48,14 +48,24 @@ def test_table_5_1_estimates_converge_within_half_a_second(table_5_1: CycleRecor
         assert _settle_time(rec.t, g, f, t0, t1, gt, ft, 0.02) <= 0.5, (t0, gt, ft)
 
 
-def test_table_5_1_link1_velocity_limited_by_the_observer_model(table_5_1: CycleRecord) -> None:
-    """Link 1's velocity regressor is the observer's model velocity with b1 = mean 1/B11 =
-    10.8 where the true 1/B11 is 9.9 (q2 = 0): its estimates get there but only to ~0.06."""
-    rec = table_5_1
-    for t0, t1, gt, ft in TABLE_5_1:
-        sel = (rec.t >= t0 + 0.5) & (rec.t < t1)
-        assert np.max(np.abs(rec.gamma_qd[sel, 0] - gt)) <= 0.08
-        assert np.max(np.abs(rec.offset_qd[sel, 0] - ft)) <= 0.04
+def test_table_5_1_link1_needs_the_scheduled_input_gain(table_5_1: CycleRecord) -> None:
+    """With the constant mean b1 = 10.8 (Eq 3.4) where the true 1/B11(q) is 9.9 to 11.7, link
+    1's velocity regressor is the model's open-loop prediction and its estimates miss the
+    tolerance; scheduling b1(q_hat) (and the Coriolis diagonal) is what brings them in."""
+    sc = load_scenario(SCENARIOS / "table-5-1-open-loop.toml")
+    ftc = dataclasses.replace(sc.controller.ftc, schedule_input=False)
+    short = dataclasses.replace(sc, duration=30.0,
+                                controller=dataclasses.replace(sc.controller, ftc=ftc))
+    rec = SimRunner(short).run().record
+    assert rec is not None
+    sel = (rec.t >= 20.5) & (rec.t < 30.0)
+    miss = np.maximum(np.abs(rec.gamma_qd[sel, 0] - 0.6), np.abs(rec.offset_qd[sel, 0]))
+    assert np.max(miss) > 0.02  # the tolerance the scheduled observer meets (above)
+    for r, rms in ((rec, 2.5e-3), (table_5_1, 1e-3)):  # velocity error of the observer
+        sel = r.t > 1.0
+        err = r.qd_hat[sel, 0] - r.qd[sel, 0]
+        assert (np.sqrt(np.mean(err ** 2)) > rms) if r is rec else (
+            np.sqrt(np.mean(err ** 2)) < rms)
 
 
 def test_table_5_1_no_false_alarm_in_fault_free_stretches(table_5_1: CycleRecord) -> None:
@@ -63,11 +73,8 @@ def test_table_5_1_no_false_alarm_in_fault_free_stretches(table_5_1: CycleRecord
     for t0, t1 in ((0, 20), (30, 40), (50, 60)):
         sel = (rec.t >= t0 + 0.5) & (rec.t < t1)
         assert np.max(np.abs(rec.gamma_q[sel] - 1.0)) <= 0.03
-        assert np.max(np.abs(rec.offset_q[sel, 1:])) <= 0.01
-        # Link 1: its observer's model error (b1, see above) leaves ~10 mrad while the
-        # estimator re-checks the sensor after a fault, until it declares it healthy.
-        assert np.max(np.abs(rec.offset_q[sel, 0])) <= 0.015
-        for i in (1, 2):
+        assert np.max(np.abs(rec.offset_q[sel])) <= 0.01
+        for i in (0, 1, 2):
             assert np.max(np.abs(rec.gamma_qd[sel, i] - 1.0)) <= 0.03
             assert np.max(np.abs(rec.offset_qd[sel, i])) <= 0.01
     # Before any fault nothing moved at all, and after a fault the sensors are found healthy
@@ -177,3 +184,17 @@ def test_thesis_alternatives_only_compare() -> None:
         rms[name] = s["pointing_error_deg"]["rms"]
     assert min(rms["pinv"], rms["pinv+comp"]) > 1.4 * rms["rls"]
     assert rms["rls+comp"] >= 0.99 * rms["rls"]
+
+
+def test_table_4_2_path_low_residual_gate_without_false_alarms() -> None:
+    """The 2 mrad position gate (possible because the scheduled observer's model error is well
+    below it): fault-free, no estimator moves once; with the Tables 5.2-5.5 faults a gain
+    identified over little motion is re-examined as the axis moves on (1.6 deg RMS with the
+    constant b1 and an 8 mrad gate, 0.11 deg now, 0.03 deg fault-free with FTC)."""
+    clean = SimRunner(load_scenario(SCENARIOS / "table-4-2-ftc.toml"), record=False)
+    clean.run()
+    ftc = getattr(clean.controller, "ftc", None)
+    assert ftc is not None
+    assert [(a.est_q.updates, a.est_qd.updates) for a in ftc.axes] == [(0, 0)] * 3
+    faulty = SimRunner(load_scenario(SCENARIOS / "table-4-2-faults-ftc.toml"), record=False)
+    assert faulty.run().summary["pointing_error_deg"]["rms"] < 0.2

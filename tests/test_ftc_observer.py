@@ -81,3 +81,34 @@ def test_coasting_runs_the_model_without_sensor_correction(gains: Gains) -> None
     # Link 3's model: qd -> b tau / 536.25 = tau, q ramps at ~0.01 rad/s.
     assert obs.v == pytest.approx(0.01 * b / -ol.a[1, 1], rel=1e-3)
     assert obs.q == pytest.approx(0.01 * (0.1 - 1.0 / 536.25), rel=2e-3)
+
+
+def test_scheduled_input_gain_keeps_the_model_consistent(gains: Gains) -> None:
+    """FtcAxis.step's known inputs: with the true input gain r b1 (here 1/B11 = 0.92 b1, as
+    at q2 = 0) and the viscous damping through the same gain, the velocity path tracks a plant
+    with that gain; told r = 1 (the constant mean of Eq 3.4) it is the model's prediction."""
+    from gimbal_rt.ftc.pipeline import FtcAxis, FtcConfig
+
+    ol = gains.observer.link(1)
+    b, d, r = ol.b, -ol.a[1, 1] / ol.b, 0.92
+    phi, gu, _, _ = discretize_observer(np.array([[0.0, 1.0], [0.0, -r * b * d]]),
+                                        np.array([0.0, r * b]), np.zeros((2, 1)), DT)
+    worst = {}
+    for told in (r, 1.0):
+        ax = FtcAxis(gains.observer, 1, FtcConfig(grace=10.0), lambda q: 0.0)
+        x = np.zeros(2)
+        err = 0.0
+        for k in range(3000):
+            u = 0.5 * np.sin(2.0 * np.pi * k * DT)  # torque over [k-1, k]
+            if k:
+                x = phi @ x + gu * u
+            ax.step(float(x[0]), float(x[1]), float(u), told)
+            err = max(err, abs(ax.qd_hat - x[1]))
+        worst[told] = err
+    assert worst[r] < 3e-4 and worst[1.0] > 30 * worst[r], worst  # ~1e-4 vs ~0.019
+    # Steady state: b(q) (u - d v) has the model's steady velocity u / d whatever r is.
+    ax = FtcAxis(gains.observer, 1, FtcConfig(grace=10.0), lambda q: 0.0)
+    ax.step(0.0, 0.0, 0.0)
+    for _ in range(5000):
+        ax.step(ax.q_hat, ax.qd_hat, 0.2, 1.1)
+    assert ax.qd_hat == pytest.approx(0.2 / d, rel=1e-6)

@@ -34,10 +34,24 @@ the estimators do not run and the controller is given the raw sensors, then the 
 Estimators (estimators.py): RLS with forgetting and an information floor (no wind-up without
 excitation), gated by the residual: an estimate moves only while a residual above
 ``threshold_position`` / ``threshold_velocity`` says a sensor changed, and for ``hold`` seconds
-after the last one. The thresholds sit above the observers' model error in normal motion
-(link 1's observer uses the mean b1 = 10.8 where 1/B11 is 9.9 at q2 = 0: ~3 mrad at 0.8
-rad/s^2); a fault smaller than them is not corrected. An episode that ends near the healthy
-sensor declares it healthy (``snap_*``), so model errors do not pile up from fault to fault.
+after the last one. The thresholds sit above the observers' model error in normal motion; a
+fault smaller than them is not corrected, and one that the estimate misses by less than them
+(e.g. a gain identified over little motion) is not re-examined: the observer follows the
+slightly wrong virtual sensor, so the residual stays at the observer's lag. Hence the position
+threshold is as low as the model allows: 2 mrad, with a false alarm in the fault-free runs only
+from ~1 mrad (link 2 on the Table 4.2 path); with the constant b1 link 1 alarms at 2 mrad.
+An episode that ends near the healthy sensor declares it healthy (``snap_*``), so model errors
+do not pile up from fault to fault.
+
+Observer model (Eq 3.6 with the input gain of the full model instead of its mean, Eq 3.4):
+the torque acts through b_i(q_hat) = 1 / B_ii(q_hat) (link 1: 9.9 to 11.7 with q2, q3 where the
+constant mean is 10.8; link 2: 51.8 to 53.5 with q3), the damping stays consistent with it
+(b_i(q) (u - f_v v), not b_i(q) u - b_i f_v v, which would change the steady velocity), the
+Coriolis diagonal c_ii(q_hat, qd_hat) qd_hat_i and link 2's gravity go through the same gain.
+All are held over the cycle and enter as known inputs (see :meth:`FtcAxis.step`), evaluated
+from the previous cycle's fault-free estimates by :class:`FtcPipeline` with the generated
+model code (scalar float, no allocation). The constant-b1 velocity estimate of link 1 is the
+model's open-loop prediction (L has ~0 in the velocity row) and was 1 % off in normal motion.
 
 Coasting: when the position sensor jumps away from the C = I observer's one-cycle prediction
 by more than ``threshold_position``, that observer runs on its model alone for ``coast``
@@ -53,6 +67,8 @@ from dataclasses import dataclass, fields
 
 from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
 from gimbal_rt.ftc.observer import FullObserver, PositionObserver
+from gimbal_rt.model._generated import coriolis_matrix as _coriolis
+from gimbal_rt.model._generated import mass_matrix as _mass
 from gimbal_rt.synthesis.gains import ObserverGains
 
 __all__ = ["FtcConfig", "FtcAxis", "FtcPipeline", "ESTIMATORS"]
@@ -72,7 +88,7 @@ class FtcConfig:
     grace: float = 1.0  # s during which the FTC does not act (thesis 5.2)
     excitation_position: float = 1e-3  # rad: spread of q_hat over the memory that excites gamma
     excitation_velocity: float = 0.01  # rad/s: the same for qd_hat
-    threshold_position: float = 8e-3  # rad: residual that starts an estimation (fault evidence)
+    threshold_position: float = 2e-3  # rad: residual that starts an estimation (fault evidence)
     threshold_velocity: float = 0.03  # rad/s
     hold: float = 1.0  # s an estimation goes on after the last residual above the threshold
     reset_stiffness: float = 10.0  # gamma information at a fresh start, in floors
@@ -81,6 +97,9 @@ class FtcConfig:
     snap_velocity: float = 0.03  # rad/s: the same for the velocity sensors
     coast: float = 0.3  # s the position observer runs on its model after the position sensor
     #                     jumped away from it by more than threshold_position (0: never)
+    schedule_input: bool = True  # observers' input gain b_i(q_hat) = 1 / B_ii(q_hat)
+    coriolis: bool = True  # and the Coriolis diagonal c_ii(q_hat, qd_hat) qd_hat_i as a known
+    #                        input (only with schedule_input)
     pinv_window: int = 10  # n of Eq 5.5
     residual_threshold: float = 0.03  # Eq 5.8: |gamma - 1| below which the sensor is trusted
     gamma_min: float = 0.1
@@ -91,6 +110,9 @@ class FtcConfig:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"ftc.estimator: expected one of {', '.join(ESTIMATORS)}, "
                              f"got {self.estimator!r}")
+        for name in ("compensate", "schedule_input", "coriolis"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"ftc.{name}: expected true or false, got {getattr(self, name)!r}")
         if isinstance(self.decimation, bool) or not isinstance(self.decimation, int) or not (
                 1 <= self.decimation <= 1000):
             raise ValueError(f"ftc.decimation: expected an integer in [1, 1000], "
@@ -139,7 +161,7 @@ class FtcAxis:
     __slots__ = ("full", "pos", "est_q", "est_qd", "_grav_f", "_grav_p", "_dec", "_ph_q",
                  "_ph_v", "_grace", "_comp", "_thr", "_dt", "k", "q_ctrl", "v_ctrl", "q_hat",
                  "qd_hat", "yv_q", "yv_qd", "_coast_n", "_coast", "_above", "_thr_q", "_p",
-                 "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active")
+                 "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active", "damping", "b")
 
     def __init__(self, observers: ObserverGains, link: int, config: FtcConfig,
                  gravity_accel: Callable[[float], float]) -> None:
@@ -175,6 +197,10 @@ class FtcAxis:
         self._coast = 0
         self._above = False
         self._dt = config.dt
+        # The model's input gain and its damping per unit torque (A22 = -b d): with the input
+        # gain scheduled, b(q) (u - d v) keeps the model's steady velocity u / d.
+        self.b = float(ol.b)
+        self.damping = -float(ol.a[1, 1]) / self.b
         self.k = 0
         self.active = False
         self.q_ctrl = self.v_ctrl = self.q_hat = self.qd_hat = self.yv_q = self.yv_qd = 0.0
@@ -210,8 +236,17 @@ class FtcAxis:
         self._nq = self._nv = 0
         self._sqx = self._sqy = self._svx = self._svy = 0.0
 
-    def step(self, yq: float, yv: float, u: float) -> None:
-        """One cycle with the sensors (y_q, y_qd) of SYNC k and the torque u over [k-1, k]."""
+    def step(self, yq: float, yv: float, u: float, r: float = 1.0, cq: float = 0.0) -> None:
+        """One cycle with the sensors (y_q, y_qd) of SYNC k and the torque u over [k-1, k].
+
+        ``r`` = b_i(q_hat) / b_i: the input gain at the start of the cycle relative to the
+        model's constant one; ``cq``: the Coriolis diagonal c_ii(q_hat, qd_hat) (N m s), a
+        velocity-proportional torque like the viscous friction. Both are held over the cycle
+        and enter as known inputs: ``r (u - (d + cq) v_hat) + b d v_hat`` on top of the
+        model's own ``-b d v_hat``, i.e. the torque input becomes u_eff below (so the
+        discretised matrices stay valid and the error poles stay where the synthesis put them;
+        the velocity feedback in u_eff only moves the model's own damping pole, which the
+        observer's error dynamics share with the plant)."""
         eq, ev = self.est_q, self.est_qd
         # Virtual sensors (Eq 5.4) with the current estimates.
         vq = (yq - eq.offset) / eq.gamma
@@ -238,19 +273,22 @@ class FtcAxis:
                 # the fault. On the rising edge only: a residual that stays large (or an
                 # observer error that grows slowly past the threshold) must not keep the
                 # observer away from its sensor for longer than one coast.
-                r = yq - eq.gamma * (full.q + full.v * self._dt) - eq.offset
-                above = r > self._thr_q or r < -self._thr_q
+                res = yq - eq.gamma * (full.q + full.v * self._dt) - eq.offset
+                above = res > self._thr_q or res < -self._thr_q
                 if above and not self._above:
                     self._coast = self._coast_n
                 self._above = above
+            d = self.damping
+            uf = r * (u - (d + cq) * full.v) + d * full.v
+            up = r * (u - (d + cq) * pos.v) + d * pos.v
             if self._coast > 0:
                 self._coast -= 1
-                full.coast(u, p[4], gf)
+                full.coast(uf, r * p[4], r * gf)
             else:
-                full.step(u, p[4], gf, p[0], vq, p[1], vv)
+                full.step(uf, r * p[4], r * gf, p[0], vq, p[1], vv)
             qh = full.q
             gp = self._grav_p(qh)
-            pos.step(u, p[5], gp, p[2], qh)
+            pos.step(up, r * p[5], r * gp, p[2], qh)
             vh_prev = p[3]
         vh = pos.v
         p[0] = vq
@@ -297,7 +335,7 @@ class FtcAxis:
 class FtcPipeline:
     """FTC of the three axes (thesis Fig 5.15)."""
 
-    __slots__ = ("config", "axes")
+    __slots__ = ("config", "axes", "_k", "_r", "_sched", "_cor")
 
     def __init__(self, observers: ObserverGains, config: FtcConfig | None = None,
                  gravity_accel2: Callable[[float], float] | None = None) -> None:
@@ -309,6 +347,13 @@ class FtcPipeline:
         self.axes = (FtcAxis(observers, 1, self.config, gravity_accel2),
                      FtcAxis(observers, 2, self.config, gravity_accel2),
                      FtcAxis(observers, 3, self.config, gravity_accel2))
+        from gimbal_rt.model.dynamics import coefficients
+
+        self._k = coefficients()
+        self._sched = self.config.schedule_input
+        self._cor = self.config.coriolis
+        a1, a2, a3 = self.axes
+        self._r = (1.0 / a1.b, 1.0 / a2.b, 1.0 / a3.b)
 
     def reset(self) -> None:
         for a in self.axes:
@@ -317,9 +362,27 @@ class FtcPipeline:
     def step(self, yq1: float, yq2: float, yq3: float, yv1: float, yv2: float, yv3: float,
              u1: float, u2: float, u3: float) -> None:
         a1, a2, a3 = self.axes
-        a1.step(yq1, yv1, u1)
-        a2.step(yq2, yv2, u2)
-        a3.step(yq3, yv3, u3)
+        if self._sched and a1.k:
+            # Input gains at the start of the cycle, from the fault-free estimates of the last
+            # one (B does not depend on q1).
+            q2, q3 = a2.q_hat, a3.q_hat
+            m11, _, _, m22, _, m33 = _mass(0.0, q2, q3, self._k)
+            s1, s2, s3 = self._r
+            r1, r2, r3 = s1 / m11, s2 / m22, s3 / m33
+            if self._cor:
+                v1, v2, v3 = a1.qd_hat, a2.qd_hat, a3.qd_hat
+                c = _coriolis(0.0, q2, q3, v1, v2, v3, self._k)
+                a1.step(yq1, yv1, u1, r1, c[0])
+                a2.step(yq2, yv2, u2, r2, c[4])
+                a3.step(yq3, yv3, u3, r3, c[8])
+            else:
+                a1.step(yq1, yv1, u1, r1)
+                a2.step(yq2, yv2, u2, r2)
+                a3.step(yq3, yv3, u3, r3)
+        else:
+            a1.step(yq1, yv1, u1)
+            a2.step(yq2, yv2, u2)
+            a3.step(yq3, yv3, u3)
 
     def estimates(self) -> list[dict[str, float | int | str]]:
         """Current (gamma, offset) of the six sensors, axis by axis."""
