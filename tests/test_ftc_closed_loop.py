@@ -198,3 +198,19 @@ def test_table_4_2_path_low_residual_gate_without_false_alarms() -> None:
     assert [(a.est_q.updates, a.est_qd.updates) for a in ftc.axes] == [(0, 0)] * 3
     faulty = SimRunner(load_scenario(SCENARIOS / "table-4-2-faults-ftc.toml"), record=False)
     assert faulty.run().summary["pointing_error_deg"]["rms"] < 0.2
+
+
+def test_table_4_2_path_excitation_aware_hold() -> None:
+    """ftc.span_position (default 0.02 rad): an episode that opens while the axis barely moves
+    stays open until the motion makes the gain identifiable, instead of closing after ``hold``
+    with a
+    (gamma, f) pair fitted at one operating point: 0.041 deg RMS with the faults against
+    0.106 deg with span 0 (close after hold), 0.027 deg fault-free."""
+    sc = load_scenario(SCENARIOS / "table-4-2-faults-ftc.toml")
+    assert sc.controller.ftc.span_position > 0.0
+    ftc = dataclasses.replace(sc.controller.ftc, span_position=0.0)
+    old = SimRunner(dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,
+                                                                           ftc=ftc)),
+                    record=False).run().summary["pointing_error_deg"]["rms"]
+    new = SimRunner(sc, record=False).run().summary["pointing_error_deg"]["rms"]
+    assert new < 0.05 < 0.08 < old

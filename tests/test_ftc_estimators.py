@@ -118,3 +118,34 @@ def test_bad_parameters_are_refused() -> None:
     with pytest.raises(ValueError, match="window"):
         FaultPinv(0)
     assert math.isfinite(FaultRls(0.9, 1e-5).gamma)
+
+
+def test_excitation_aware_hold_waits_for_motion_to_identify_the_gain() -> None:
+    """span > 0: an episode opened at rest stays open (offset explains the jump, gamma holds)
+    until the regressor has spanned ``span``, so the gain is identified once the axis moves;
+    a residual back above the gate after a quiet memory starts a fresh episode."""
+    est = FaultRls(LAM, T0 * 1e-3**2, 1e-9, (0.1, 10.0), 5e-3, 20, 10.0, span=0.05,
+                   max_hold=1000)
+    for _ in range(100):
+        est.update(0.4, 0.4)
+    for _ in range(200):  # 2 s at rest with a 0.7 gain fault: ten times the hold
+        est.update(0.4, 0.7 * 0.4)
+    assert est.active
+    assert est.gamma == pytest.approx(1.0, abs=0.01)
+    assert est.gamma * 0.4 + est.offset == pytest.approx(0.28, abs=1e-4)
+    for k in range(100):  # the axis moves: 0.4 -> 0.6
+        x = 0.4 + 0.002 * k
+        est.update(x, 0.7 * x)
+    assert est.gamma == pytest.approx(0.7, abs=0.01)
+    for _ in range(30):  # at rest again, the episode closes after the hold
+        est.update(0.6, 0.42)
+    assert not est.active
+    capped = FaultRls(LAM, T0 * 1e-3**2, 1e-9, (0.1, 10.0), 5e-3, 20, 10.0, span=0.05,
+                      max_hold=50)
+    for _ in range(10):
+        capped.update(0.4, 0.4)
+    for _ in range(100):  # never moves: max_hold + hold samples later the episode is over
+        capped.update(0.4, 0.28)
+    assert not capped.active
+    with pytest.raises(ValueError, match="threshold and hold"):
+        FaultRls(0.9, 1e-5, span=-1.0)

@@ -38,6 +38,14 @@ the estimate within (``snap_gamma``, ``snap_offset``) of the healthy sensor decl
 healthy (1, 0): the idea of the thesis' compensated sensor (Eq 5.8, |gamma - 1| <= 0.03), but
 decided once per episode instead of every sample (which is what made it chatter, Fig 5.7) and
 with the offset in the test (which is why it failed on additive faults, Fig 5.6).
+
+Excitation-aware hold (``span`` > 0; 0, the default, is the behaviour above bit for bit): an
+episode that opens while the axis barely moves cannot tell gain from offset, and closing it
+after ``hold`` leaves a pair fitted at one operating point that later motion reveals only
+slowly (the observer follows the wrong virtual sensor meanwhile). With ``span`` the hold does
+not count down until the regressor has spanned ``span`` within the episode (or ``max_hold``
+samples passed, which bounds the at-rest dead reckoning), and a residual back above the gate
+after one quiet memory starts a fresh episode (an episode may now outlast its fault).
 """
 
 from __future__ import annotations
@@ -59,12 +67,13 @@ class FaultRls:
 
     __slots__ = ("gamma", "offset", "lam", "_r0g", "_r0f", "_a", "_b", "_c", "gmin", "gmax",
                  "updates", "threshold", "hold", "_left", "residual", "_reset_stiffness",
-                 "snap_gamma", "snap_offset")
+                 "snap_gamma", "snap_offset", "span", "max_hold", "_xmin", "_xmax", "_ident",
+                 "_age", "_quiet")
 
     def __init__(self, forgetting: float, r0_gamma: float, r0_offset: float = 1e-6,
                  gamma_bounds: tuple[float, float] = (0.1, 10.0), threshold: float = 0.0,
                  hold: int = 0, reset_stiffness: float = 1000.0, snap_gamma: float = 0.0,
-                 snap_offset: float = 0.0) -> None:
+                 snap_offset: float = 0.0, span: float = 0.0, max_hold: int = 0) -> None:
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"ftc forgetting factor: expected 0 < lambda < 1, got {forgetting}")
         if not (r0_gamma > 0.0 and r0_offset > 0.0):
@@ -72,7 +81,7 @@ class FaultRls:
         lo, hi = gamma_bounds
         if not 0.0 < lo < 1.0 < hi:
             raise ValueError(f"ftc gamma bounds: expected 0 < lo < 1 < hi, got {gamma_bounds}")
-        if not threshold >= 0.0 or hold < 0:
+        if not threshold >= 0.0 or hold < 0 or not span >= 0.0 or max_hold < 0:
             raise ValueError("ftc residual threshold and hold: expected >= 0")
         self.lam = float(forgetting)
         self._r0g = (1.0 - self.lam) * float(r0_gamma)
@@ -82,6 +91,12 @@ class FaultRls:
         self.hold = int(hold)
         self.snap_gamma = float(snap_gamma)
         self.snap_offset = float(snap_offset)
+        self.span = float(span)
+        self.max_hold = int(max_hold)
+        self._xmin = self._xmax = 0.0
+        self._ident = True
+        self._age = 0
+        self._quiet = 0
         # gamma information right after a reset, in units of the floor r0_gamma (decays as
         # lambda^k towards the floor)
         self._reset_stiffness = float(reset_stiffness) / (1.0 - self.lam)
@@ -102,6 +117,8 @@ class FaultRls:
         self._b = 0.0
         self._c = self._r0f * s
         self._left = 0
+        self._ident = True
+        self._age = 0
         self.residual = 0.0
         self.updates = 0
 
@@ -119,7 +136,10 @@ class FaultRls:
         e = y - self.gamma * x - self.offset
         self.residual = e
         if e > self.threshold or e < -self.threshold:
-            fresh = self._left <= 0
+            # A new change: no episode open, or (with the excitation-aware hold, where an
+            # episode can outlast a fault) a residual back above the gate after a quiet memory.
+            fresh = self._left <= 0 or (self.span > 0.0 and self._quiet * (1.0 - lam) >= 1.0)
+            self._quiet = 0
             self._left = self.hold + 1
             if fresh:
                 # A new fault: what was learnt before it describes the old sensor, forget it
@@ -130,14 +150,30 @@ class FaultRls:
                 self._a = self._r0g * self._reset_stiffness
                 self._b = 0.0
                 self._c = self._r0f / (1.0 - lam)
+                self._xmin = self._xmax = x
+                self._ident = self.span <= 0.0
+                self._age = 0
                 return
+        else:
+            self._quiet += 1
         a = lam * self._a + self._r0g + x * x
         b = lam * self._b + x
         c = lam * self._c + self._r0f + 1.0
         self._a, self._b, self._c = a, b, c
         if self._left <= 0:
             return
-        self._left -= 1
+        if not self._ident:
+            # Excitation-aware hold: the episode does not close before the axis has moved
+            # enough for the gain to be told from the offset (or max_hold samples passed).
+            if x < self._xmin:
+                self._xmin = x
+            elif x > self._xmax:
+                self._xmax = x
+            self._age += 1
+            if self._xmax - self._xmin >= self.span or self._age >= self.max_hold:
+                self._ident = True
+        if self._ident:
+            self._left -= 1
         if self._left == 0 and abs(self.gamma - 1.0) <= self.snap_gamma and \
                 abs(self.offset) <= self.snap_offset:
             # End of an episode that found the sensor (nearly) healthy again: it is healthy.

@@ -95,6 +95,12 @@ class FtcConfig:
     snap_position: float = 0.012  # rad: an episode ending with |f| below this and |gamma - 1|
     #                              below residual_threshold declares the sensor healthy again
     snap_velocity: float = 0.03  # rad/s: the same for the velocity sensors
+    span_position: float = 0.02  # rad: an episode closes only after q_hat spanned this much
+    #                              (gain identifiable) or after max_hold s (0: close after hold)
+    span_velocity: float = 0.0  # rad/s: the same for qd_hat; off: velocity gains need
+    #                            acceleration, and on the slow sines of Tables 5.2-5.5 holding
+    #                            the episode open left qd1's gain at 0.70 for a true 0.9
+    max_hold: float = 2.0  # s
     coast: float = 0.3  # s the position observer runs on its model after the position sensor
     #                     jumped away from it by more than threshold_position (0: never)
     schedule_input: bool = True  # observers' input gain b_i(q_hat) = 1 / B_ii(q_hat)
@@ -122,7 +128,7 @@ class FtcConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"ftc.{name}: expected a finite number, got {v!r}")
-            if name in ("grace", "coast"):
+            if name in ("grace", "coast", "span_position", "span_velocity", "max_hold"):
                 if v < 0.0:
                     raise ValueError(f"ftc.{name}: expected >= 0 s, got {v}")
             elif v <= 0.0:
@@ -173,16 +179,17 @@ class FtcAxis:
         bounds = (config.gamma_min, config.gamma_max)
         if config.estimator == "rls":
             hold = round(config.hold / (config.decimation * config.dt))
+            mh = round(config.max_hold / (config.decimation * config.dt))
             self.est_q: FaultRls | FaultPinv = FaultRls(
                 config.forgetting(False),
                 config.memory_samples(False) * config.excitation_position ** 2, 1e-9, bounds,
                 config.threshold_position, hold, config.reset_stiffness,
-                config.residual_threshold, config.snap_position)
+                config.residual_threshold, config.snap_position, config.span_position, mh)
             self.est_qd: FaultRls | FaultPinv = FaultRls(
                 config.forgetting(True),
                 config.memory_samples(True) * config.excitation_velocity ** 2, 1e-9, bounds,
                 config.threshold_velocity, hold, config.reset_stiffness,
-                config.residual_threshold, config.snap_velocity)
+                config.residual_threshold, config.snap_velocity, config.span_velocity, mh)
         else:
             self.est_q = FaultPinv(config.pinv_window, bounds)
             self.est_qd = FaultPinv(config.pinv_window, bounds)

@@ -38,7 +38,7 @@ def coefficients(p):
 
 
 def mass_matrix(q1, q2, q3, k):
-    s1 = sin(q1); c1 = cos(q1); s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
+    s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
     (k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15, k16, k17, k18, k19, k20, k21, k22, k23, k24, k25, k26, k27, k28, k29,) = k
     x0 = s2**2
     x1 = c2*s2
@@ -53,7 +53,7 @@ def mass_matrix(q1, q2, q3, k):
 
 
 def coriolis_matrix(q1, q2, q3, qd1, qd2, qd3, k):
-    s1 = sin(q1); c1 = cos(q1); s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
+    s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
     (k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15, k16, k17, k18, k19, k20, k21, k22, k23, k24, k25, k26, k27, k28, k29,) = k
     x0 = k8*s3
     x1 = qd2*x0
@@ -100,13 +100,13 @@ def coriolis_matrix(q1, q2, q3, qd1, qd2, qd3, k):
 
 
 def gravity(q1, q2, q3, k):
-    s1 = sin(q1); c1 = cos(q1); s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
+    s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
     (k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15, k16, k17, k18, k19, k20, k21, k22, k23, k24, k25, k26, k27, k28, k29,) = k
     return (0, -c2*k20 - c3*k18*s2 + k17*s2*s3 - k19*s2, -c2*(c3*k17 + k18*s3),)
 
 
 def potential(q1, q2, q3, k):
-    s1 = sin(q1); c1 = cos(q1); s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
+    s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
     (k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15, k16, k17, k18, k19, k20, k21, k22, k23, k24, k25, k26, k27, k28, k29,) = k
     return (c2*c3*k18 - c2*k17*s3 + c2*k19 - k20*s2 - k21,)
 
@@ -122,7 +122,7 @@ def rotation03(q1, q2, q3):
 def make_forward_dynamics(k, fv):
     (k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15, k16, k17, k18, k19, k20, k21, k22, k23, k24, k25, k26, k27, k28, k29,) = k
     def forward_dynamics_bound(q1, q2, q3, qd1, qd2, qd3, t1, t2, t3):
-        s1 = sin(q1); c1 = cos(q1); s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
+        s2 = sin(q2); c2 = cos(q2); s3 = sin(q3); c3 = cos(q3)
         x0 = s2**2
         x1 = c2*s2
         x2 = s3**2

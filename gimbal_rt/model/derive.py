@@ -236,9 +236,28 @@ def generate() -> str:
     out += ["    " + line if line else line for line in lines[1:-2]]
     out += ["    return forward_dynamics_bound", "", ""]
     text = "\n".join(out).rstrip() + "\n"
+    text = _drop_unused_trig(text, trig.strip())
     # rotation03 takes no coefficients
     return text.replace("def rotation03(q1, q2, q3):\n" + trig + "\n" + unpack + "\n",
                         "def rotation03(q1, q2, q3):\n" + trig + "\n")
+
+
+def _drop_unused_trig(text: str, trig: str) -> str:
+    """Evaluate only the sines and cosines a function uses (B does not depend on q1, so most
+    functions never need sin q1, cos q1: two libm calls saved per evaluation)."""
+    import re
+
+    blocks = re.split(r"(?m)^(?=def )", text)
+    out = []
+    for block in blocks:
+        if trig in block:
+            body = block.replace(trig, "")
+            used = [part for part in trig.split("; ")
+                    if re.search(rf"\b{part.split(' = ')[0]}\b", body)]
+            block = block.replace(trig, "; ".join(used)) if used else re.sub(
+                rf"(?m)^ *{re.escape(trig)}\n", "", block)
+        out.append(block)
+    return "".join(out)
 
 
 def main(argv: list[str] | None = None) -> int:
