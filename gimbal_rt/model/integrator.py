@@ -31,8 +31,8 @@ __all__ = ["Plant"]
 class Plant:
     """The gimbal's true state (q, qd), advanced by :meth:`step` one period ``dt`` at a time.
 
-    ``q``, ``qd`` are numpy views updated in place after every step (read them, don't write
-    them); ``t`` is the simulated time and ``k`` the number of steps taken.
+    ``state`` is (q1, q2, q3, qd1, qd2, qd3) as floats (the fast read); ``q``, ``qd`` are numpy
+    copies of it; ``t`` is the simulated time and ``k`` the number of steps taken.
     """
 
     def __init__(
@@ -51,8 +51,6 @@ class Plant:
         self._f = forward_dynamics_scalar(self.params)
         self.dt = float(dt)
         self.substeps = int(substeps)
-        self.q = np.zeros(3)
-        self.qd = np.zeros(3)
         self.k = 0
         self.reset(q0, qd0)
 
@@ -62,9 +60,17 @@ class Plant:
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
             raise ValueError("initial state must be finite")
         self._s = [float(q[0]), float(q[1]), float(q[2]), float(qd[0]), float(qd[1]), float(qd[2])]
-        self.q[:] = q
-        self.qd[:] = qd
         self.k = 0
+
+    @property
+    def q(self) -> NDArray[np.float64]:
+        """Joint angles (rad), a copy."""
+        return np.array(self._s[:3])
+
+    @property
+    def qd(self) -> NDArray[np.float64]:
+        """Joint rates (rad/s), a copy."""
+        return np.array(self._s[3:])
 
     @property
     def t(self) -> float:
@@ -101,13 +107,6 @@ class Plant:
             v2 += h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
             v3 += h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
         self._s = [q1, q2, q3, v1, v2, v3]
-        q, qd = self.q, self.qd
-        q[0] = q1
-        q[1] = q2
-        q[2] = q3
-        qd[0] = v1
-        qd[1] = v2
-        qd[2] = v3
         self.k += 1
 
 

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from gimbal_rt.control.controller import GimbalController
-from gimbal_rt.model import default_params
-from gimbal_rt.sim.hardware import EmbeddedHardware, ModelHardware
+from gimbal_rt.model import default_params, optical_axis
+from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig
+from gimbal_rt.sim.hardware import EmbeddedHardware, ModelHardware, embedded_hardware
 from gimbal_rt.sim.record import NCOL, CycleRecord
 from gimbal_rt.sim.scenario import DT, Scenario, ScenarioError
 from gimbal_rt.sim.summary import Metrics
@@ -61,12 +62,8 @@ class _DrivePid:
     its factory gains) closes each axis on the raw sensors; the master only sends targets."""
 
     def __init__(self, limits: tuple[float, float, float]) -> None:
-        try:
-            from drive_emulator.cascade import PidCascade, factory_gains
-        except ImportError:
-            raise ScenarioError("controller.mode \"drive-pid\" needs drive_emulator.cascade "
-                                "(the drives' CSP cascade, PidCascade), which is not available "
-                                "in this build") from None
+        from drive_emulator.cascade import PidCascade, factory_gains
+
         self.tau = np.zeros(3)
         self._limits = limits
         self._axes = [PidCascade(factory_gains(i + 1), DT) for i in range(3)]
@@ -123,21 +120,10 @@ class SimRunner:
         self.goal_results: list[dict[str, Any]] = []
         self._goal_k: list[tuple[int, int]] = []  # (cycle the goal is sent, index)
         if sc.goals:
-            try:
-                from gimbal_rt.planner import Planner, PlannerConfig
-            except ImportError:
-                raise ScenarioError(f"{sc.source}: goal: needs gimbal_rt.planner, which is not "
-                                    "available in this build") from None
             pcfg = PlannerConfig.from_mapping({"dt": DT, **sc.planner}, "planner")
             self.planner = Planner(pcfg, sc.q0)
             self._goal_k = [(round(g.at / DT), i) for i, g in enumerate(sc.goals)]
         if sc.feedforward:
-            try:
-                from gimbal_rt.planner import FeedForward
-            except ImportError:
-                raise ScenarioError(f"{sc.source}: controller.feedforward: needs "
-                                    "gimbal_rt.planner.FeedForward, not available in this "
-                                    "build") from None
             self.feedforward = FeedForward(self.params)
         self.metrics = Metrics(sc, self.params)
 
@@ -275,8 +261,6 @@ class SimRunner:
 
     # ------------------------------------------------------------------ goals
     def _submit(self, i: int, k: int, arrive_k: list[tuple[int, int]]) -> None:
-        from gimbal_rt.planner import GoalError
-
         g = self.scenario.goals[i]
         res: dict[str, Any] = {"index": i, "at": g.at, "target": list(g.fields["target"]),
                                "accepted": False, "error": None, "error_deg_at_arrive": None}
@@ -295,8 +279,6 @@ class SimRunner:
         self.goal_results.append(res)
 
     def _arrived(self, j: int, state: tuple[float, ...]) -> None:
-        from gimbal_rt.model import optical_axis
-
         res = self.goal_results[j]
         target = np.asarray(res["target"], dtype=float)
         axis = optical_axis(np.asarray(state[:3]))
@@ -319,8 +301,6 @@ def run_scenario(scenario: Scenario, bus: bool = True, interface: str = "virtual
             raise ScenarioError(f"{scenario.source}: controller.mode \"drive-pid\" runs the "
                                 "drives' CSP cascade in the busless model only; the master "
                                 "drives CST (torque) today: use --bus none")
-        from gimbal_rt.sim.hardware import embedded_hardware
-
         hardware = embedded_hardware(scenario, default_params(), interface=interface,
                                      channel=channel, bitrate=bitrate, report=report)
     try:
