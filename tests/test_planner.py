@@ -346,3 +346,46 @@ def test_any_refused_goal_leaves_the_motion_bit_for_bit_unchanged(raw: dict[str,
         assert str(exc).startswith(f"{exc.field}: ")
         probe = range(k, 12000, 7)
         assert [p.state(j) for j in probe] == [twin.state(j) for j in probe]
+
+
+# Mid-motion refusals where feasibility alternates with the duration's parity right at the edge
+# (the blend joins at n // 2): n feasible, n + 1 not, n + 2 feasible. The earliest time given
+# must be the first feasible one, so that 1 ms and 2 ms earlier are both refused.
+PARITY_EDGE: list[tuple[bool, dict[str, Any], int, dict[str, Any]]] = [
+    (True, {"target": [-1.5954832336210911, 0.07542097328584951, -4.709276769432798],
+            "arrive": 2.375941326128814, "stretch": True}, 905,
+     {"target": [0.6277553091501851, 4.0680626118750425, -3.153996559506292],
+      "tilt": -0.2666735588193898, "arrive": 0.7279602186359784}),
+    (True, {"target": [-2.916310803027675, -0.9967934345009697, -0.3408049700155038],
+            "arrive": 2.861104521643755, "stretch": True}, 566,
+     {"target": [4.914186758496474, -1.7005604407460284, -3.1952139880175903],
+      "tilt": 1.2353182451769893, "arrive": 0.6172218958307907}),
+    # A real mid-motion refusal under the default limits (1.4 rad/s on axis 1).
+    (False, {"target": [1.0, -1.0, -0.5], "arrive": 1.0}, 400,
+     {"target": [-1.0, 0.5, 0.3], "tilt": 0.1, "arrive": 0.05}),
+]
+
+
+@pytest.mark.parametrize(("tight", "first", "k", "goal"), PARITY_EDGE)
+def test_mid_motion_earliest_is_the_first_feasible_cycle(
+        tight: bool, first: dict[str, Any], k: int, goal: dict[str, Any]) -> None:
+    cfg = TIGHT if tight else PlannerConfig()
+
+    def fresh() -> Planner:
+        p = Planner(cfg, [0.0, 0.0, 0.0])
+        p.submit(first, 0)
+        return p
+
+    p = fresh()
+    assert any(p.state(k)[3:9])  # really mid-motion
+    with pytest.raises(GoalError, match="earliest feasible arrive") as err:
+        p.submit(goal, k)
+    m = re.search(r"earliest feasible arrive is ([0-9.]+) s", str(err.value))
+    assert m is not None
+    earliest = float(m.group(1))
+    fresh().submit({**goal, "arrive": earliest}, k)
+    for back in (1e-3, 2e-3, 3e-3):
+        with pytest.raises(GoalError):
+            fresh().submit({**goal, "arrive": earliest - back}, k)
+    info = p.submit({**goal, "stretch": True}, k)
+    assert info.stretched and info.k_arrive == k + round(earliest / cfg.dt)

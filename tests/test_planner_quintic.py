@@ -15,6 +15,7 @@ from gimbal_rt.planner.quintic import (
     peaks,
     quintic_coefficients,
     rest_to_rest_coefficients,
+    speed_peaks,
 )
 
 val = st.floats(-10.0, 10.0, allow_nan=False)
@@ -79,3 +80,10 @@ def test_hull_bounds_enclose_the_exact_peaks(q0: float, v0: float, a0: float, qf
     slack = 1e-12 * (1.0 + sum(abs(x) for x in c))
     assert hmin <= pmin + slack and hmax >= pmax - slack
     assert hv >= v - slack and ha >= a - slack
+
+
+@given(q0=val, v0=val, a0=val, qf=val, vf=val, af=val, t=st.floats(0.05, 20.0))
+def test_speed_peaks_are_the_speed_part_of_peaks(q0: float, v0: float, a0: float, qf: float,
+                                                 vf: float, af: float, t: float) -> None:
+    c = quintic_coefficients(q0, v0, a0, qf, vf, af, t)
+    assert speed_peaks(c) == peaks(c)[2:]

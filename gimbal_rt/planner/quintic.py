@@ -27,6 +27,7 @@ __all__ = [
     "rest_to_rest_coefficients",
     "poly_eval",
     "peaks",
+    "speed_peaks",
     "hull_bounds",
 ]
 
@@ -141,14 +142,8 @@ def peaks(c: Coeffs) -> tuple[float, float, float, float]:
     a, b, cc, d, e, f = c
     if a == 0.0 and b == 0.0 and cc == 0.0 and d == 0.0 and e == 0.0:
         return f, f, 0.0, 0.0
-    vel = (5.0 * a, 4.0 * b, 3.0 * cc, 2.0 * d, e)
-    acc = (20.0 * a, 12.0 * b, 6.0 * cc, 2.0 * d)
-    jerk = (60.0 * a, 24.0 * b, 6.0 * cc)
-    j_roots = _quad_roots(*jerk)
-    a_roots = _roots_between(acc, jerk, j_roots)
+    vel, acc, a_roots, vmax, amax = _speed_peaks(c)
     v_roots = _roots_between(vel, acc, a_roots)
-    amax = max(abs(poly_eval(acc, x)) for x in (0.0, 1.0, *j_roots))
-    vmax = max(abs(poly_eval(vel, x)) for x in (0.0, 1.0, *a_roots))
     p0, p1 = f, a + b + cc + d + e + f
     pmin, pmax = min(p0, p1), max(p0, p1)
     for x in v_roots:
@@ -156,6 +151,27 @@ def peaks(c: Coeffs) -> tuple[float, float, float, float]:
         pmin = min(pmin, p)
         pmax = max(pmax, p)
     return pmin, pmax, vmax, amax
+
+
+def _speed_peaks(c: Coeffs) -> tuple[tuple[float, ...], tuple[float, ...], list[float],
+                                      float, float]:
+    a, b, cc, d, e, _f = c
+    vel = (5.0 * a, 4.0 * b, 3.0 * cc, 2.0 * d, e)
+    acc = (20.0 * a, 12.0 * b, 6.0 * cc, 2.0 * d)
+    jerk = (60.0 * a, 24.0 * b, 6.0 * cc)
+    j_roots = _quad_roots(*jerk)
+    a_roots = _roots_between(acc, jerk, j_roots)
+    amax = max(abs(poly_eval(acc, x)) for x in (0.0, 1.0, *j_roots))
+    vmax = max(abs(poly_eval(vel, x)) for x in (0.0, 1.0, *a_roots))
+    return vel, acc, a_roots, vmax, amax
+
+
+def speed_peaks(c: Coeffs) -> tuple[float, float]:
+    """(max |dS/dtau|, max |d2S/dtau2|) over tau in [0, 1], exactly: :func:`peaks` without
+    the position extremes (one root search fewer), for when the position is known to be fine
+    from :func:`hull_bounds`."""
+    _vel, _acc, _roots, vmax, amax = _speed_peaks(c)
+    return vmax, amax
 
 
 def hull_bounds(c: Coeffs) -> tuple[float, float, float, float]:
