@@ -137,6 +137,22 @@ def test_at_rest_nothing_is_invented_and_a_jump_is_still_caught() -> None:
     assert np.max(np.abs(rec.q[:, 1] - 0.5)) < 5e-3  # the true link 2 hardly moved
 
 
+def test_coast_takes_link2_gravity_at_the_observer_not_at_the_jumped_sensor() -> None:
+    """An offset of 0.2 rad on q2 at rest: while the position observer coasts, link 2's
+    gravity is evaluated at its own position (ftc.coast_gravity, default). At the jumped
+    virtual sensor it was a phantom acceleration that put q_hat, and so the camera, 2 mrad
+    off (0.005 mrad now)."""
+    dev = {}
+    for on in (True, False):
+        rec = SimRunner(scenario_from_dict(_base(
+            duration=5.0, ftc={"coast_gravity": on}, initial={"q": [0.3, 0.5, 0.2]},
+            setpoint=[{"at": 0.0, "q": [0.3, 0.5, 0.2]}],
+            fault=[{"axis": 2, "sensor": "position", "start": 3.0, "offset": 0.2}]))).run().record
+        assert rec is not None
+        dev[on] = float(np.max(np.abs(rec.q[rec.t >= 3.0, 1] - 0.5)))
+    assert dev[True] < 1e-4 < 1e-3 < dev[False]
+
+
 def test_start_up_grace_period() -> None:
     """Thesis 5.2: the observer starts away from the truth (here the gimbal moves at start),
     and during the grace period the FTC does not act: no estimate, the loop on the raw
@@ -171,8 +187,11 @@ def test_open_loop_mode_does_not_let_faults_move_the_gimbal() -> None:
 
 def test_thesis_alternatives_only_compare() -> None:
     """Why RLS is the default (thesis 5.1): on the Tables 5.2-5.5 run the Eq 5.5 pseudo-
-    inverse loses the pointing (it wanders whenever an axis slows down) with or without the
-    compensated sensor (Eq 5.6-5.8), and on top of RLS the compensation buys nothing."""
+    inverse wanders whenever an axis slows down; with the compensated sensor (Eq 5.6-5.8) that
+    loses the pointing (38 deg RMS), without it the position observer's coast now catches most
+    of it (9.271 deg against RLS's 9.265; 13.3 deg while the coast evaluated link 2's gravity at
+    the jumped sensor, 36 deg without a coast), and on top of RLS the compensation buys
+    nothing."""
     sc = load_scenario(SCENARIOS / "tables-5-2-5-5-ftc.toml")
     rms = {}
     for name, kw in (("rls", {}), ("rls+comp", {"compensate": True}),
@@ -182,7 +201,8 @@ def test_thesis_alternatives_only_compare() -> None:
                                    ftc=dataclasses.replace(sc.controller.ftc, **kw))
         s = SimRunner(dataclasses.replace(sc, controller=ctrl), record=False).run().summary
         rms[name] = s["pointing_error_deg"]["rms"]
-    assert min(rms["pinv"], rms["pinv+comp"]) > 1.4 * rms["rls"]
+    assert rms["pinv+comp"] > 1.4 * rms["rls"]
+    assert rms["pinv"] >= rms["rls"]
     assert rms["rls+comp"] >= 0.99 * rms["rls"]
 
 
@@ -190,22 +210,23 @@ def test_table_4_2_path_low_residual_gate_without_false_alarms() -> None:
     """The 2 mrad position gate (possible because the scheduled observer's model error is well
     below it): fault-free, no estimator moves once; with the Tables 5.2-5.5 faults a gain
     identified over little motion is re-examined as the axis moves on (1.6 deg RMS with the
-    constant b1 and an 8 mrad gate, 0.11 deg now, 0.03 deg fault-free with FTC)."""
+    constant b1 and an 8 mrad gate). The issue's criterion: with the faults the RMS pointing
+    error is within 25 % of the fault-free run's (0.0332 against 0.0272 deg: 1.22)."""
     clean = SimRunner(load_scenario(SCENARIOS / "table-4-2-ftc.toml"), record=False)
-    clean.run()
+    clean_rms = clean.run().summary["pointing_error_deg"]["rms"]
     ftc = getattr(clean.controller, "ftc", None)
     assert ftc is not None
     assert [(a.est_q.updates, a.est_qd.updates) for a in ftc.axes] == [(0, 0)] * 3
     faulty = SimRunner(load_scenario(SCENARIOS / "table-4-2-faults-ftc.toml"), record=False)
-    assert faulty.run().summary["pointing_error_deg"]["rms"] < 0.2
+    assert faulty.run().summary["pointing_error_deg"]["rms"] <= 1.25 * clean_rms
 
 
 def test_table_4_2_path_excitation_aware_hold() -> None:
     """ftc.span_position (default 0.02 rad): an episode that opens while the axis barely moves
     stays open until the motion makes the gain identifiable, instead of closing after ``hold``
     with a
-    (gamma, f) pair fitted at one operating point: 0.041 deg RMS with the faults against
-    0.106 deg with span 0 (close after hold), 0.027 deg fault-free."""
+    (gamma, f) pair fitted at one operating point: 0.033 deg RMS with the faults against
+    0.129 deg with span 0 (close after hold), 0.027 deg fault-free."""
     sc = load_scenario(SCENARIOS / "table-4-2-faults-ftc.toml")
     assert sc.controller.ftc.span_position > 0.0
     ftc = dataclasses.replace(sc.controller.ftc, span_position=0.0)
@@ -213,4 +234,4 @@ def test_table_4_2_path_excitation_aware_hold() -> None:
                                                                            ftc=ftc)),
                     record=False).run().summary["pointing_error_deg"]["rms"]
     new = SimRunner(sc, record=False).run().summary["pointing_error_deg"]["rms"]
-    assert new < 0.05 < 0.08 < old
+    assert new < 0.035 < 0.1 < old

@@ -149,3 +149,48 @@ def test_excitation_aware_hold_waits_for_motion_to_identify_the_gain() -> None:
     assert not capped.active
     with pytest.raises(ValueError, match="threshold and hold"):
         FaultRls(0.9, 1e-5, span=-1.0)
+
+
+def test_healthy_hypothesis_ends_an_episode_when_the_sensor_heals_at_rest() -> None:
+    """healthy > 0: a gain identified while moving (0.8), the sensor healing while the axis
+    rests. Without the test the episode ends at (0.8, 0.12), which explains the reading at
+    that one point only; with it (1, 0) is declared after ``healthy_min`` samples. A real fault
+    at rest is not taken for healthy: y - x is the fault itself."""
+    rng = np.random.default_rng(3)
+    x, n = _moving(300, rng)
+    out = []
+    for healthy in (0.0, 2e-3):
+        est = FaultRls(LAM, T0 * 1e-3**2, 1e-9, (0.1, 10.0), 5e-3, 20, 10.0, 0.03, 0.012,
+                       healthy=healthy, healthy_min=5)
+        for k in range(300):
+            est.update(x[k], 0.8 * x[k] + n[k])
+        assert est.gamma == pytest.approx(0.8, abs=0.01)
+        for _ in range(50):  # at rest at 0.6, still faulty
+            est.update(0.6, 0.48)
+        for k in range(50):  # healed at rest
+            est.update(0.6, 0.6 + n[k])
+            if k == 6:
+                assert est.active == (healthy == 0.0)
+        out.append((est.gamma, est.offset, est.healthy_snaps))
+        if healthy:
+            for _ in range(50):  # a new fault at rest: an offset, never "healthy"
+                est.update(0.6, 0.42)
+            assert est.healthy_snaps == 1
+            assert est.gamma * 0.6 + est.offset == pytest.approx(0.42, abs=1e-4)
+    assert out[0][0] == pytest.approx(0.8, abs=0.02) and out[0][2] == 0
+    assert out[1] == (1.0, 0.0, 1)
+    with pytest.raises(ValueError, match="threshold and hold"):
+        FaultRls(0.9, 1e-5, healthy=-1.0)
+
+
+def test_ftc_config_refuses_bad_coast_and_healthy_settings() -> None:
+    from gimbal_rt.ftc.pipeline import FtcConfig
+
+    with pytest.raises(ValueError, match="healthy_samples"):
+        FtcConfig(healthy_samples=0)
+    with pytest.raises(ValueError, match="coast_bias"):
+        FtcConfig(coast_bias=-0.1)
+    with pytest.raises(ValueError, match="healthy_position"):
+        FtcConfig(healthy_position=-1e-3)
+    with pytest.raises(ValueError, match="coast_gravity"):
+        FtcConfig(coast_gravity=1)  # type: ignore[arg-type]

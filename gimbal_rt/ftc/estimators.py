@@ -46,6 +46,15 @@ slowly (the observer follows the wrong virtual sensor meanwhile). With ``span`` 
 not count down until the regressor has spanned ``span`` within the episode (or ``max_hold``
 samples passed, which bounds the at-rest dead reckoning), and a residual back above the gate
 after one quiet memory starts a fresh episode (an episode may now outlast its fault).
+
+Healthy hypothesis (``healthy`` > 0; 0, the default, is the behaviour above bit for bit): the
+snap above waits for the episode to end, and an episode opened by a sensor that healed at rest
+ends with whatever (gamma, f) pair explains the reading at that one point. So within an episode
+the estimator also keeps exponentially weighted moments of the samples since the change and,
+after ``healthy_min`` of them, compares the weighted squared residual of (1, 0) with that of
+its estimate: if (1, 0) is no worse by more than ``healthy``^2 per sample, the sensor is
+healthy and the episode ends (``healthy_snaps`` counts these). A real fault is never taken for
+healthy this way: the regressor is the fault-free estimate, so y - x is the fault itself.
 """
 
 from __future__ import annotations
@@ -68,12 +77,14 @@ class FaultRls:
     __slots__ = ("gamma", "offset", "lam", "_r0g", "_r0f", "_a", "_b", "_c", "gmin", "gmax",
                  "updates", "threshold", "hold", "_left", "residual", "_reset_stiffness",
                  "snap_gamma", "snap_offset", "span", "max_hold", "_xmin", "_xmax", "_ident",
-                 "_age", "_quiet")
+                 "_age", "_quiet", "healthy", "healthy_min", "healthy_snaps", "_n", "_sx",
+                 "_sy", "_sxx", "_sxy", "_syy", "_shh", "_s1")
 
     def __init__(self, forgetting: float, r0_gamma: float, r0_offset: float = 1e-6,
                  gamma_bounds: tuple[float, float] = (0.1, 10.0), threshold: float = 0.0,
                  hold: int = 0, reset_stiffness: float = 1000.0, snap_gamma: float = 0.0,
-                 snap_offset: float = 0.0, span: float = 0.0, max_hold: int = 0) -> None:
+                 snap_offset: float = 0.0, span: float = 0.0, max_hold: int = 0,
+                 healthy: float = 0.0, healthy_min: int = 10) -> None:
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"ftc forgetting factor: expected 0 < lambda < 1, got {forgetting}")
         if not (r0_gamma > 0.0 and r0_offset > 0.0):
@@ -81,7 +92,8 @@ class FaultRls:
         lo, hi = gamma_bounds
         if not 0.0 < lo < 1.0 < hi:
             raise ValueError(f"ftc gamma bounds: expected 0 < lo < 1 < hi, got {gamma_bounds}")
-        if not threshold >= 0.0 or hold < 0 or not span >= 0.0 or max_hold < 0:
+        if not threshold >= 0.0 or hold < 0 or not span >= 0.0 or max_hold < 0 or \
+                not healthy >= 0.0 or healthy_min < 1:
             raise ValueError("ftc residual threshold and hold: expected >= 0")
         self.lam = float(forgetting)
         self._r0g = (1.0 - self.lam) * float(r0_gamma)
@@ -93,6 +105,11 @@ class FaultRls:
         self.snap_offset = float(snap_offset)
         self.span = float(span)
         self.max_hold = int(max_hold)
+        self.healthy = float(healthy)
+        self.healthy_min = int(healthy_min)
+        self.healthy_snaps = 0
+        self._n = 0
+        self._sx = self._sy = self._sxx = self._sxy = self._syy = self._shh = self._s1 = 0.0
         self._xmin = self._xmax = 0.0
         self._ident = True
         self._age = 0
@@ -121,6 +138,7 @@ class FaultRls:
         self._age = 0
         self.residual = 0.0
         self.updates = 0
+        self.healthy_snaps = 0
 
     @property
     def information(self) -> tuple[float, float, float]:
@@ -130,6 +148,34 @@ class FaultRls:
     @property
     def active(self) -> bool:
         return self._left > 0
+
+    def _healthy_test(self, x: float, y: float) -> bool:
+        """Healthy hypothesis: does (1, 0) explain this episode's samples as well as the
+        estimate, within ``healthy`` RMS? Then the sensor is healthy and the episode ends."""
+        lam = self.lam
+        d = y - x
+        self._n += 1
+        self._sx = lam * self._sx + x
+        self._sy = lam * self._sy + y
+        self._sxx = lam * self._sxx + x * x
+        self._sxy = lam * self._sxy + x * y
+        self._syy = lam * self._syy + y * y
+        self._shh = lam * self._shh + d * d
+        self._s1 = lam * self._s1 + 1.0
+        if self._n < self.healthy_min or (self.gamma == 1.0 and self.offset == 0.0):
+            return False
+        n1 = self._s1  # weight of the window (sum of lam^j)
+        g, f = self.gamma, self.offset
+        # Weighted squared residual of the estimate over the window (moments, no buffer).
+        je = (self._syy - 2.0 * g * self._sxy - 2.0 * f * self._sy + g * g * self._sxx
+              + 2.0 * g * f * self._sx + f * f * n1)
+        if self._shh > je + n1 * self.healthy * self.healthy:
+            return False
+        self.gamma = 1.0
+        self.offset = 0.0
+        self._left = 0
+        self.healthy_snaps += 1
+        return True
 
     def update(self, x: float, y: float) -> None:
         lam = self.lam
@@ -153,6 +199,8 @@ class FaultRls:
                 self._xmin = self._xmax = x
                 self._ident = self.span <= 0.0
                 self._age = 0
+                self._n = 0
+                self._sx = self._sy = self._sxx = self._sxy = self._syy = self._shh = self._s1 = 0.0
                 return
         else:
             self._quiet += 1
@@ -161,6 +209,8 @@ class FaultRls:
         c = lam * self._c + self._r0f + 1.0
         self._a, self._b, self._c = a, b, c
         if self._left <= 0:
+            return
+        if self.healthy > 0.0 and self._healthy_test(x, y):
             return
         if not self._ident:
             # Excitation-aware hold: the episode does not close before the axis has moved
@@ -202,7 +252,7 @@ class FaultPinv:
     """
 
     __slots__ = ("gamma", "offset", "_xs", "_ys", "_i", "_n", "_sx", "_sy", "_sxx", "_sxy",
-                 "gmin", "gmax", "updates")
+                 "gmin", "gmax", "updates", "healthy_snaps")
 
     def __init__(self, window: int = 10, gamma_bounds: tuple[float, float] = (0.1, 10.0)) -> None:
         if window < 1:
@@ -215,6 +265,7 @@ class FaultPinv:
         self._i = self._n = 0
         self._sx = self._sy = self._sxx = self._sxy = 0.0
         self.updates = 0
+        self.healthy_snaps = 0  # no healthy test here (the interface of FaultRls)
 
     def reset(self, gamma: float = 1.0, offset: float = 0.0) -> None:
         self.gamma, self.offset = float(gamma), float(offset)

@@ -56,7 +56,24 @@ model's open-loop prediction (L has ~0 in the velocity row) and was 1 % off in n
 Coasting: when the position sensor jumps away from the C = I observer's one-cycle prediction
 by more than ``threshold_position``, that observer runs on its model alone for ``coast``
 seconds, so that the jump does not leak into q_hat (the fault-free memory the estimator
-compares the sensor with) during the tens of milliseconds the estimator needs.
+compares the sensor with) during the tens of milliseconds the estimator needs. Two things keep
+the coast on the truth (``coast_gravity``, ``coast_bias``): link 2's gravity input is evaluated
+at the observer's own predicted position, not at the virtual sensor that has just jumped (0.2
+rad of offset there is ~8 rad/s^2 of phantom acceleration: at rest it put q_hat 2 mrad off in
+50 ms, which the slow C = I position correction then took seconds to undo, and it was most of
+the transients when faults began or ended on the Table 4.2 path); and the mean correction the
+sensors applied over the last ``coast_bias`` seconds (state after a sensor step minus after a
+model step) is applied during the coast, so that a model error the sensors were balancing (a
+torque the model does not explain) is not integrated into a drift. Table 4.2 path with the
+Tables 5.2-5.5 faults: 0.0410 deg RMS without either, 0.0337 with the gravity fix, 0.0332 with
+both (fault-free 0.0272); neither acts in a run without a coast.
+
+Healthy hypothesis (``healthy_position`` / ``healthy_velocity``, off by default): within an
+episode, the estimator also scores (1, 0) against its estimate over the samples since the
+change and declares the sensor healthy as soon as (1, 0) explains them as well, to within that
+RMS (estimators.py). It ends an episode opened by a sensor healing at rest at once, but with
+the coast fixed it bought nothing (0.0332 deg on the path above either way, 9.2646 -> 9.2747
+deg on Tables 5.2-5.5, with 2 mrad over 5 samples), so it stays a switch.
 """
 
 from __future__ import annotations
@@ -101,8 +118,17 @@ class FtcConfig:
     #                            acceleration, and on the slow sines of Tables 5.2-5.5 holding
     #                            the episode open left qd1's gain at 0.70 for a true 0.9
     max_hold: float = 2.0  # s
+    healthy_position: float = 0.0  # rad: within an episode, (1, 0) is declared as soon as it
+    #                               explains the samples since the change as well as the
+    #                               estimate does, to within this RMS (0: off)
+    healthy_velocity: float = 0.0  # rad/s: the same for the velocity sensors
+    healthy_samples: int = 10  # estimator samples an episode needs before that test
     coast: float = 0.3  # s the position observer runs on its model after the position sensor
     #                     jumped away from it by more than threshold_position (0: never)
+    coast_bias: float = 0.05  # s: memory of the observer's mean sensor correction, which a
+    #                          coast keeps applying (0: coast on the bare model)
+    coast_gravity: bool = True  # while coasting, link 2's gravity input at the observer's
+    #                              own position instead of at the virtual sensor
     schedule_input: bool = True  # observers' input gain b_i(q_hat) = 1 / B_ii(q_hat)
     coriolis: bool = True  # and the Coriolis diagonal c_ii(q_hat, qd_hat) qd_hat_i as a known
     #                        input (only with schedule_input)
@@ -116,7 +142,7 @@ class FtcConfig:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"ftc.estimator: expected one of {', '.join(ESTIMATORS)}, "
                              f"got {self.estimator!r}")
-        for name in ("compensate", "schedule_input", "coriolis"):
+        for name in ("compensate", "schedule_input", "coriolis", "coast_gravity"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ftc.{name}: expected true or false, got {getattr(self, name)!r}")
         if isinstance(self.decimation, bool) or not isinstance(self.decimation, int) or not (
@@ -128,9 +154,10 @@ class FtcConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"ftc.{name}: expected a finite number, got {v!r}")
-            if name in ("grace", "coast", "span_position", "span_velocity", "max_hold"):
+            if name in ("grace", "coast", "span_position", "span_velocity", "max_hold",
+                        "coast_bias", "healthy_position", "healthy_velocity"):
                 if v < 0.0:
-                    raise ValueError(f"ftc.{name}: expected >= 0 s, got {v}")
+                    raise ValueError(f"ftc.{name}: expected >= 0, got {v}")
             elif v <= 0.0:
                 raise ValueError(f"ftc.{name}: expected > 0, got {v}")
         for name in ("memory", "memory_velocity"):
@@ -139,6 +166,10 @@ class FtcConfig:
                                  f"({self.decimation * self.dt} s), got {getattr(self, name)}")
         if not 0.0 < self.gamma_min < 1.0 < self.gamma_max:
             raise ValueError("ftc.gamma_min / gamma_max: expected 0 < gamma_min < 1 < gamma_max")
+        if isinstance(self.healthy_samples, bool) or not isinstance(self.healthy_samples, int) or (
+                self.healthy_samples < 1):
+            raise ValueError(f"ftc.healthy_samples: expected an integer >= 1, got "
+                             f"{self.healthy_samples!r}")
         if isinstance(self.pinv_window, bool) or not isinstance(self.pinv_window, int) or (
                 self.pinv_window < 1):
             raise ValueError(f"ftc.pinv_window: expected an integer >= 1, got "
@@ -167,7 +198,8 @@ class FtcAxis:
     __slots__ = ("full", "pos", "est_q", "est_qd", "_grav_f", "_grav_p", "_dec", "_ph_q",
                  "_ph_v", "_grace", "_comp", "_thr", "_dt", "k", "q_ctrl", "v_ctrl", "q_hat",
                  "qd_hat", "yv_q", "yv_qd", "_coast_n", "_coast", "_above", "_thr_q", "_p",
-                 "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active", "damping", "b")
+                 "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active", "damping", "b", "_hsnap",
+                 "_cb", "_cq", "_cv", "_coast_grav")
 
     def __init__(self, observers: ObserverGains, link: int, config: FtcConfig,
                  gravity_accel: Callable[[float], float]) -> None:
@@ -184,12 +216,14 @@ class FtcAxis:
                 config.forgetting(False),
                 config.memory_samples(False) * config.excitation_position ** 2, 1e-9, bounds,
                 config.threshold_position, hold, config.reset_stiffness,
-                config.residual_threshold, config.snap_position, config.span_position, mh)
+                config.residual_threshold, config.snap_position, config.span_position, mh,
+                config.healthy_position, config.healthy_samples)
             self.est_qd: FaultRls | FaultPinv = FaultRls(
                 config.forgetting(True),
                 config.memory_samples(True) * config.excitation_velocity ** 2, 1e-9, bounds,
                 config.threshold_velocity, hold, config.reset_stiffness,
-                config.residual_threshold, config.snap_velocity, config.span_velocity, mh)
+                config.residual_threshold, config.snap_velocity, config.span_velocity, mh,
+                config.healthy_velocity, config.healthy_samples)
         else:
             self.est_q = FaultPinv(config.pinv_window, bounds)
             self.est_qd = FaultPinv(config.pinv_window, bounds)
@@ -203,6 +237,11 @@ class FtcAxis:
         self._coast_n = round(config.coast / config.dt)
         self._coast = 0
         self._above = False
+        self._hsnap = 0
+        # Low-pass weight of the mean correction (0: off).
+        self._cb = math.exp(-config.dt / config.coast_bias) if config.coast_bias > 0.0 else 0.0
+        self._cq = self._cv = 0.0
+        self._coast_grav = config.coast_gravity
         self._dt = config.dt
         # The model's input gain and its damping per unit torque (A22 = -b d): with the input
         # gain scheduled, b(q) (u - d v) keeps the model's steady velocity u / d.
@@ -238,6 +277,8 @@ class FtcAxis:
         self.active = False
         self._coast = 0
         self._above = False
+        self._hsnap = 0
+        self._cq = self._cv = 0.0
         self.est_q.reset()
         self.est_qd.reset()
         self._nq = self._nv = 0
@@ -288,9 +329,29 @@ class FtcAxis:
             d = self.damping
             uf = r * (u - (d + cq) * full.v) + d * full.v
             up = r * (u - (d + cq) * pos.v) + d * pos.v
+            cb = self._cb
             if self._coast > 0:
                 self._coast -= 1
+                if self._coast_grav:
+                    # Link 2's gravity at the observer's own (predicted) position: the virtual
+                    # sensor it would otherwise be evaluated at is the one that just jumped
+                    # (0.2 rad there is ~8 rad/s^2 of phantom acceleration on link 2).
+                    gf = self._grav_f(full.q + full.v * self._dt)
                 full.coast(uf, r * p[4], r * gf)
+                if cb > 0.0:
+                    # Keep applying the correction the sensors made on average just before:
+                    # it balances the model's error (at rest, a torque the model does not
+                    # explain), which the bare model would integrate into a drift.
+                    full.q += self._cq
+                    full.v += self._cv
+            elif cb > 0.0:
+                q0, v0 = full.q, full.v
+                full.coast(uf, r * p[4], r * gf)
+                qc, vc = full.q, full.v
+                full.q, full.v = q0, v0
+                full.step(uf, r * p[4], r * gf, p[0], vq, p[1], vv)
+                self._cq = cb * self._cq + (1.0 - cb) * (full.q - qc)
+                self._cv = cb * self._cv + (1.0 - cb) * (full.v - vc)
             else:
                 full.step(uf, r * p[4], r * gf, p[0], vq, p[1], vv)
             qh = full.q
@@ -329,6 +390,10 @@ class FtcAxis:
             if self._nq == dec:
                 inv = 1.0 / dec
                 eq.update(self._sqx * inv, self._sqy * inv)
+                if eq.healthy_snaps != self._hsnap:
+                    # The sensor was found healthy again: no reason to coast any longer.
+                    self._hsnap = eq.healthy_snaps
+                    self._coast = 0
             self._sqx = self._sqy = 0.0
             self._nq = 0
         if ph == self._ph_v:
