@@ -52,7 +52,7 @@ class EmulatorConfig:
     sensors: SensorConfig | None = None  # None: the defaults, with dt = period
     faults: tuple[SensorFault, ...] = ()
     params: GimbalParams | None = None
-    substeps: int = 2
+    substeps: int | None = None  # RK4 steps per SYNC period (None: the plant's own choice)
 
     def __post_init__(self) -> None:
         if not self.nodes or len(set(self.nodes)) != len(self.nodes) or not all(

@@ -134,7 +134,7 @@ def test_energy_is_conserved_without_friction_and_torque() -> None:
     for _ in range(3):
         q0 = rng.uniform(-math.pi, math.pi, 3)
         qd0 = rng.uniform(-2.0, 2.0, 3)
-        plant = Plant(p, q0, qd0, dt=1e-3, substeps=2)
+        plant = Plant(p, q0, qd0, dt=1e-3)
         e0 = kinetic_energy(q0, qd0, p) + potential_energy(q0, p)
         scale = kinetic_energy(q0, qd0, p) + abs(potential_energy(q0, p))
         worst = 0.0
@@ -146,7 +146,7 @@ def test_energy_is_conserved_without_friction_and_torque() -> None:
         assert worst < 1e-6, worst
 
 
-@pytest.mark.parametrize("torque", ["constant", "sine"])
+@pytest.mark.parametrize("torque", ["constant", "sine", "switching"])
 def test_integrator_agrees_with_solve_ivp(torque: str) -> None:
     q0, qd0 = np.array([0.2, -0.4, 0.1]), np.array([0.0, 0.3, -0.2])
     plant = Plant(q0=q0, qd0=qd0)
@@ -154,6 +154,8 @@ def test_integrator_agrees_with_solve_ivp(torque: str) -> None:
     def tau_at(k: int) -> np.ndarray:
         if torque == "constant":
             return np.array([0.8, -0.5, 0.3])
+        if torque == "switching":  # link 3 reversing every 50 ms: its fast mode keeps ringing
+            return np.array([0.8, -0.5, 0.3 if (k // 50) % 2 else -0.3])
         t = k * 1e-3
         return np.array([1.5 * math.sin(2 * t), 2.0 * math.cos(3 * t), 0.4 * math.sin(5 * t)])
 

@@ -85,7 +85,8 @@ class FullObserver:
     identified the fault (the "inertia" thesis 5.2 asks of the observer, made explicit).
     """
 
-    __slots__ = ("q", "v", "_c", "_m", "gravity_input", "matrices", "error_poles")
+    __slots__ = ("q", "v", "_c", "_m", "_d", "dq", "dv", "gravity_input", "matrices",
+                 "error_poles")
 
     def __init__(self, link: ObserverLink, dt: float = 1e-3) -> None:
         f, b, g = _continuous(link, position_only=False)
@@ -101,6 +102,12 @@ class FullObserver:
         mphi, mgu, mw0, mw1 = discretize_observer(a, np.array([0.0, float(link.b)]), e_g, dt)
         self._m = tuple(tuple(float(x) for x in (mphi[i, 0], mphi[i, 1], mgu[i], mw0[i, 0],
                                                    mw1[i, 0])) for i in range(2))
+        # step() minus coast() from the same state and inputs: the correction the sensors
+        # make in one cycle (linear in state, inputs and sensors), for step_tracked().
+        self._d = tuple(tuple(self._c[i][j] - (self._m[i][j] if j < 5 else 0.0)
+                              for j in range(9)) for i in range(2))
+        self.dq = 0.0
+        self.dv = 0.0
         self.gravity_input = bool(link.gravity_input)
         self.q = 0.0
         self.v = 0.0
@@ -118,6 +125,18 @@ class FullObserver:
                   + a7 * yv0 + a8 * yv1)
         self.v = (b0 * q + b1 * v + b2 * u + b3 * g0 + b4 * g1 + b5 * yq0 + b6 * yq1
                   + b7 * yv0 + b8 * yv1)
+
+    def step_tracked(self, u: float, g0: float, g1: float, yq0: float, yq1: float, yv0: float,
+                     yv1: float) -> None:
+        """:meth:`step`, also leaving in ``dq``, ``dv`` how far the sensors moved the state
+        this cycle compared with a :meth:`coast` (the model alone)."""
+        (d0, d1, d2, d3, d4, d5, d6, d7, d8), (e0, e1, e2, e3, e4, e5, e6, e7, e8) = self._d
+        q, v = self.q, self.v
+        self.dq = (d0 * q + d1 * v + d2 * u + d3 * g0 + d4 * g1 + d5 * yq0 + d6 * yq1
+                   + d7 * yv0 + d8 * yv1)
+        self.dv = (e0 * q + e1 * v + e2 * u + e3 * g0 + e4 * g1 + e5 * yq0 + e6 * yq1
+                   + e7 * yv0 + e8 * yv1)
+        self.step(u, g0, g1, yq0, yq1, yv0, yv1)
 
     def coast(self, u: float, g0: float, g1: float) -> None:
         """Advance over one cycle on the model only (no sensor correction)."""

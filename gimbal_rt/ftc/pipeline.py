@@ -345,13 +345,9 @@ class FtcAxis:
                     full.q += self._cq
                     full.v += self._cv
             elif cb > 0.0:
-                q0, v0 = full.q, full.v
-                full.coast(uf, r * p[4], r * gf)
-                qc, vc = full.q, full.v
-                full.q, full.v = q0, v0
-                full.step(uf, r * p[4], r * gf, p[0], vq, p[1], vv)
-                self._cq = cb * self._cq + (1.0 - cb) * (full.q - qc)
-                self._cv = cb * self._cv + (1.0 - cb) * (full.v - vc)
+                full.step_tracked(uf, r * p[4], r * gf, p[0], vq, p[1], vv)
+                self._cq = cb * self._cq + (1.0 - cb) * full.dq
+                self._cv = cb * self._cv + (1.0 - cb) * full.dv
             else:
                 full.step(uf, r * p[4], r * gf, p[0], vq, p[1], vv)
             qh = full.q

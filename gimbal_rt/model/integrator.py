@@ -4,19 +4,23 @@ Owns :class:`Plant`, the one physics state of a simulation, advanced one control
 time with the torque held constant over it (zero-order hold, as a drive applies its target
 torque from SYNC to SYNC). Must not know about sensors, buses or controllers.
 
-Scheme: classical Runge-Kutta 4 with ``substeps`` equal sub-steps per period (default 2, so
-h = 0.5 ms). Why: link 3's mechanical time constant is I3/f_v = 1.86 ms, the fastest mode of the
-plant (lambda = -536 1/s). RK4's amplification at lambda*h = -0.27 differs from exp(lambda*h) by
-about 1e-5 relative per step, and stays far inside its stability limit (|lambda h| < 2.78); with
-one 1 ms sub-step the error is 40 times larger (6e-4) and still converges, but the 1e-6 rad
-agreement with a tight ``solve_ivp`` reference after 1 s (tests/test_model_integrator.py) needs
-two. An implicit scheme buys nothing here: the plant is mildly stiff at most, and RK4 on the
-generated scalar code costs ~4 evaluations x 2 sub-steps per period (measured in tests/bench).
+Scheme: classical Runge-Kutta 4, one step per 1 ms period by default (``substeps``; a longer
+period is split into steps of at most ``MAX_STEP`` = 1 ms). Why that is
+enough although link 3's mechanical time constant is I3/f_v = 1.86 ms (lambda = -536 1/s, the
+stiffest mode): lambda h = -0.54 is far inside RK4's stability limit (|lambda h| < 2.78), its
+amplification there is within 6e-4 of exp(lambda h), and that error acts on a velocity transient
+that decays within a few steps. Position is what accumulates, and measured against a tight
+``solve_ivp`` reference (DOP853, rtol 1e-12) one RK4 step per period is within 2e-9 rad after 1 s
+under constant, switching and sinusoidal torque (velocity 1e-6 rad/s); two sub-steps gain 20x
+more accuracy nobody needs at twice the cost (tests/test_model_physics.py checks < 1e-6 rad).
+The torque changes only at period boundaries (zero-order hold), so within a step the dynamics
+are smooth, which is what RK4 needs. An implicit scheme buys nothing for a mildly stiff plant.
 The arithmetic is plain float code in a fixed order, so a run is bit-for-bit repeatable.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -25,7 +29,10 @@ from numpy.typing import ArrayLike, NDArray
 from gimbal_rt.model.dynamics import forward_dynamics_scalar
 from gimbal_rt.model.params import GimbalParams, default_params
 
-__all__ = ["Plant"]
+__all__ = ["Plant", "MAX_STEP"]
+
+#: Longest RK4 step (s) the plant takes: a longer period is split into equal sub-steps.
+MAX_STEP = 1e-3
 
 
 class Plant:
@@ -41,10 +48,13 @@ class Plant:
         q0: ArrayLike = (0.0, 0.0, 0.0),
         qd0: ArrayLike = (0.0, 0.0, 0.0),
         dt: float = 1e-3,
-        substeps: int = 2,
+        substeps: int | None = None,
     ) -> None:
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt}")
+        if substeps is None:
+            # As many RK4 steps as keep h <= MAX_STEP (lambda h >= -0.54 on link 3).
+            substeps = max(1, math.ceil(dt / MAX_STEP - 1e-9))
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.params = params if params is not None else default_params()
