@@ -22,6 +22,8 @@ class Hardware(Protocol):
     #: Measured joint angles (rad) and rates (rad/s) of the last ``read``, updated in place.
     q_meas: list[float]
     qd_meas: list[float]
+    #: Resolution (N m per axis) of the torques ``write`` can carry, None if exact.
+    torque_quantum: tuple[float, ...] | None
 
     def read(self, k: int) -> None:
         """SYNC ``k``: latch the sensors into ``q_meas`` / ``qd_meas``."""

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gimbal_rt.cli import main
+from gimbal_rt.model import default_params
 from gimbal_rt.sim.runner import run_scenario
 from gimbal_rt.sim.scenario import scenario_from_dict
 
@@ -71,3 +72,35 @@ def test_drive_pid_over_the_bus_is_refused_clearly(tmp_path: Path,
     p.write_text('duration = 1.0\n[controller]\nmode = "drive-pid"\n')
     assert main(["sim", str(p)]) == 2
     assert "busless model only" in capsys.readouterr().err
+
+
+def _ftc_updates(runner: Any) -> list[tuple[int, int]]:
+    return [(a.est_q.updates, a.est_qd.updates) for a in runner.controller.ftc.axes]
+
+
+def test_ftc_over_the_bus_knows_the_torque_quantum() -> None:
+    """The drives apply whole per-mille torque steps (8.3 mN m); the controller rounds to them
+    so that its observers are told the torque really applied. Told the float behind it, the
+    FTC raises false alarms on link 2 on the fault-free Table 4.2 path."""
+    import tomllib
+
+    from gimbal_rt.sim.hardware import embedded_hardware
+    from gimbal_rt.sim.runner import SimRunner
+
+    doc = tomllib.loads((SCENARIOS / "table-4-2-ftc.toml").read_text())
+    doc["duration"] = 22.0
+    sc = scenario_from_dict(doc)
+    updates = {}
+    for aware in (True, False):
+        hw = embedded_hardware(sc, default_params())
+        try:
+            runner = SimRunner(sc, record=False, hardware=hw)
+            assert hw.torque_quantum == pytest.approx((8.3e-3,) * 3)
+            if not aware:
+                runner.controller.set_torque_quantum(None)
+            runner.run()
+            updates[aware] = _ftc_updates(runner)
+        finally:
+            hw.close()
+    assert updates[True] == [(0, 0)] * 3
+    assert updates[False] != [(0, 0)] * 3

@@ -79,6 +79,21 @@ class GimbalController:
         self.q_used = [0.0, 0.0, 0.0]
         self.v_used = [0.0, 0.0, 0.0]
         self.k = 0
+        self._quantum: tuple[float, float, float] | None = None
+
+    def set_torque_quantum(self, quantum: Sequence[float] | None) -> None:
+        """Round every torque to these steps (N m per axis; None: exact), the resolution of
+        the fieldbus' target torque (0x6071 in per mille of 0x6076), so that the torque the
+        FTC's observers are told is the torque the drives apply. Without it the 8.3 mN m
+        quantum is an unexplained input: on the Table 4.2 path it raised link 2's residual
+        over the gate with no fault at all (2290 estimator updates, 0.17 deg RMS)."""
+        if quantum is None:
+            self._quantum = None
+            return
+        q = tuple(float(x) for x in quantum)
+        if len(q) != 3 or not all(x > 0.0 and math.isfinite(x) for x in q):
+            raise ValueError(f"torque quantum: expected 3 positive numbers (N m), got {quantum!r}")
+        self._quantum = (q[0], q[1], q[2])
 
     def hold_torque(self, q: Sequence[float]) -> tuple[float, float, float]:
         """The model's gravity torque at q (link 2 only: link 1 turns about gravity and link 3's
@@ -142,6 +157,13 @@ class GimbalController:
             tau = self.ipd.step(q1, q2, q3, v1, v2, v3, r1, r2, r3,
                                 float(tau_ff[0]), float(tau_ff[1]), float(tau_ff[2]), 1.0,
                                 float(qd_ref[0]), float(qd_ref[1]), float(qd_ref[2]))
+        qz = self._quantum
+        if qz is not None:
+            # What the drives will really apply (the bus carries whole torque quanta): the
+            # observers must be told that torque, not the float behind it.
+            tau[0] = round(tau[0] / qz[0]) * qz[0]
+            tau[1] = round(tau[1] / qz[1]) * qz[1]
+            tau[2] = round(tau[2] / qz[2]) * qz[2]
         h[3 * p] = float(tau[0])
         h[3 * p + 1] = float(tau[1])
         h[3 * p + 2] = float(tau[2])

@@ -37,6 +37,11 @@ class FieldbusHardware:
         return self._truth() if self._truth is not None else None
 
     @property
+    def torque_quantum(self) -> tuple[float, ...]:
+        """The resolution of the torques written (N m per axis), from the drives' 0x6076."""
+        return self.master.torque_quantum
+
+    @property
     def missed(self) -> int:
         """TPDO1s that did not arrive in their cycle so far."""
         return self.master.missed

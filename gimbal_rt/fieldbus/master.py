@@ -357,6 +357,11 @@ class Cia402Master:
         self.missed += len(fresh) - sum(fresh)
         return self.q, self.qd
 
+    @property
+    def torque_quantum(self) -> tuple[float, ...]:
+        """N m per unit of the RPDO's target torque, per node (from 0x6076 read at start-up)."""
+        return tuple(1.0 / x if x > 0.0 else 0.0 for x in self._nm_per)
+
     def send_torques(self, tau: Sequence[float] | NDArray[np.float64]) -> None:
         """RPDO1 to every node: its controlword + torque (N m -> per mille of 0x6076).
 

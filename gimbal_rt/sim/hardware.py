@@ -47,6 +47,7 @@ class ModelHardware:
         self.qd_clean = self.sensors.qd_clean
         self._latched = self.plant.state
         self._pending = [0.0, 0.0, 0.0]
+        self.torque_quantum: tuple[float, ...] | None = None  # no bus: torques are exact
 
     def read(self, k: int) -> None:
         s = self.plant.state

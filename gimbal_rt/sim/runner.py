@@ -115,6 +115,7 @@ class SimRunner:
         else:
             self.controller = GimbalController(gains, sc.controller)
             self.controller.reset(sc.q0, sc.qd0, hold=not sc.feedforward)
+            self.controller.set_torque_quantum(hardware.torque_quantum)
         self.planner: Any = None
         self.feedforward: Any = None
         self.goal_results: list[dict[str, Any]] = []
