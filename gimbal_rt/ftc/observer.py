@@ -76,6 +76,17 @@ def _continuous(link: ObserverLink, position_only: bool) -> tuple[FloatArray, Fl
     return f, np.array([0.0, float(link.b)]), g
 
 
+
+def _rows(matrices: tuple[np.ndarray, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The two rows of a discretised observer as floats for the scalar step: the state (q, v),
+    the torque, then the (start, end of cycle) pair of every first-order-hold input."""
+    phi, gu, w0, w1 = matrices
+
+    def row(i: int) -> tuple[float, ...]:
+        held = [x for j in range(w0.shape[1]) for x in (w0[i, j], w1[i, j])]
+        return tuple(float(x) for x in (phi[i, 0], phi[i, 1], gu[i], *held))
+    return row(0), row(1)
+
 class FullObserver:
     """C = I observer (position path): inputs torque, virtual position and virtual velocity.
 
@@ -92,16 +103,12 @@ class FullObserver:
         f, b, g = _continuous(link, position_only=False)
         self.matrices = discretize_observer(f, b, g, dt)
         self.error_poles = np.linalg.eigvals(f)
-        phi, gu, w0, w1 = self.matrices
         # Row-wise float coefficients: x, v, u, g0, g1, yq0, yq1, yv0, yv1.
-        self._c = tuple(tuple(float(x) for x in (phi[i, 0], phi[i, 1], gu[i], w0[i, 0], w1[i, 0],
-                                                   w0[i, 1], w1[i, 1], w0[i, 2], w1[i, 2]))
-                        for i in range(2))
+        self._c = _rows(self.matrices)
         a = np.asarray(link.a, dtype=float)
         e_g = np.array([[0.0], [1.0 if link.gravity_input else 0.0]])
-        mphi, mgu, mw0, mw1 = discretize_observer(a, np.array([0.0, float(link.b)]), e_g, dt)
-        self._m = tuple(tuple(float(x) for x in (mphi[i, 0], mphi[i, 1], mgu[i], mw0[i, 0],
-                                                   mw1[i, 0])) for i in range(2))
+        # The model alone (coast): x, v, u, g0, g1.
+        self._m = _rows(discretize_observer(a, np.array([0.0, float(link.b)]), e_g, dt))
         # step() minus coast() from the same state and inputs: the correction the sensors
         # make in one cycle (linear in state, inputs and sensors), for step_tracked().
         self._d = tuple(tuple(self._c[i][j] - (self._m[i][j] if j < 5 else 0.0)
@@ -155,11 +162,8 @@ class PositionObserver:
         f, b, g = _continuous(link, position_only=True)
         self.matrices = discretize_observer(f, b, g, dt)
         self.error_poles = np.linalg.eigvals(f)
-        phi, gu, w0, w1 = self.matrices
         # Row-wise float coefficients: x, v, u, g0, g1, y0, y1.
-        self._c = tuple(tuple(float(x) for x in (phi[i, 0], phi[i, 1], gu[i], w0[i, 0], w1[i, 0],
-                                                   w0[i, 1], w1[i, 1]))
-                        for i in range(2))
+        self._c = _rows(self.matrices)
         self.gravity_input = bool(link.gravity_input)
         self.q = 0.0
         self.v = 0.0
