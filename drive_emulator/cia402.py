@@ -12,8 +12,11 @@ from __future__ import annotations
 
 from protocol.cia402 import (
     CW_FAULT_RESET,
+    TRANSITIONS,
+    Command,
     QuickStop,
     State,
+    decode_command,
     state_bits,
 )
 
@@ -23,6 +26,13 @@ __all__ = ["PowerStateMachine", "POWERED"]
 POWERED = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE})
 
 S = State  # short name for the state table below
+
+#: The commanded transitions of the shared table: (state, command) -> (number, target).
+_COMMANDED: dict[tuple[State, Command], tuple[int, State]] = {
+    (t.source, t.command): (t.number, t.target) for t in TRANSITIONS
+    if t.source is not None and t.command is not None}
+#: The commands a controlword's low byte matches (bits 8-15 never select a command).
+_COMMANDS: tuple[tuple[Command, ...], ...] = tuple(decode_command(cw) for cw in range(256))
 
 
 class PowerStateMachine:
@@ -59,70 +69,27 @@ class PowerStateMachine:
         st = self.state
         if st is S.FAULT:
             if edge and fault_cleared:
-                self.state = S.SWITCH_ON_DISABLED
-                return 15
+                number, self.state = _COMMANDED[(S.FAULT, Command.FAULT_RESET)]
+                return number
             return 0
         if bit7 or st in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE):
             return 0
-        low = cw & 0x0F
-        if not cw & 0x02:  # disable voltage: 0xxx xx0x
-            if st is S.READY_TO_SWITCH_ON:
-                self.state = S.SWITCH_ON_DISABLED
-                return 7
-            if st is S.OPERATION_ENABLED:
-                self.state = S.SWITCH_ON_DISABLED
-                return 9
-            if st is S.SWITCHED_ON:
-                self.state = S.SWITCH_ON_DISABLED
-                return 10
-            if st is S.QUICK_STOP_ACTIVE:
+        # The command patterns overlap in pairs (switch on / disable operation, enable
+        # operation / switch on + enable); the present state picks the one with a transition.
+        for command in _COMMANDS[cw & 0xFF]:
+            hit = _COMMANDED.get((st, command))
+            if hit is None:
+                continue
+            number, target = hit
+            option = QuickStop(self.quick_stop_option)
+            if number == 16 and not option.stays:
+                return 0  # back to OPERATION ENABLED only for options 5-8
+            if number == 11 and option == QuickStop.DISABLE:
+                # option 0: no ramp, the drive function is disabled at once (11 then 12)
                 self.state = S.SWITCH_ON_DISABLED
                 return 12
-            return 0
-        if not cw & 0x04:  # quick stop: 0xxx x01x
-            if st is S.READY_TO_SWITCH_ON:
-                self.state = S.SWITCH_ON_DISABLED
-                return 7
-            if st is S.SWITCHED_ON:
-                self.state = S.SWITCH_ON_DISABLED
-                return 10
-            if st is S.OPERATION_ENABLED:
-                if self.quick_stop_option == QuickStop.DISABLE:
-                    # option 0: no ramp, the drive function is disabled at once (11 then 12)
-                    self.state = S.SWITCH_ON_DISABLED
-                    return 12
-                self.state = S.QUICK_STOP_ACTIVE
-                return 11
-            return 0
-        if not cw & 0x01:  # shutdown: 0xxx x110
-            if st is S.SWITCH_ON_DISABLED:
-                self.state = S.READY_TO_SWITCH_ON
-                return 2
-            if st is S.SWITCHED_ON:
-                self.state = S.READY_TO_SWITCH_ON
-                return 6
-            if st is S.OPERATION_ENABLED:
-                self.state = S.READY_TO_SWITCH_ON
-                return 8
-            return 0
-        if low == 0x07:  # switch on / disable operation: 0xxx 0111
-            if st is S.READY_TO_SWITCH_ON:
-                self.state = S.SWITCHED_ON
-                return 3
-            if st is S.OPERATION_ENABLED:
-                self.state = S.SWITCHED_ON
-                return 5
-            return 0
-        # low == 0x0F: enable operation (or switch on + enable from READY TO SWITCH ON)
-        if st is S.SWITCHED_ON:
-            self.state = S.OPERATION_ENABLED
-            return 4
-        if st is S.READY_TO_SWITCH_ON:
-            self.state = S.OPERATION_ENABLED  # "switch on + enable operation": 3 then 4
-            return 4
-        if st is S.QUICK_STOP_ACTIVE and QuickStop(self.quick_stop_option).stays:
-            self.state = S.OPERATION_ENABLED
-            return 16
+            self.state = target
+            return number
         return 0
 
     def fault(self) -> int:
