@@ -1,9 +1,20 @@
 """``drive-emulator``: the three emulated drives as a process on a python-can bus.
 
-Owns the command line (python-can's -i/-c/-b, ``--nodes``, ``--scenario``, ``--period``) and
-running the emulator until SIGINT/SIGTERM (or ``--duration`` seconds of wall time). Prints the
-nodes, the bus and the bus load of the drives' default PDO set at start-up. Errors in the
-arguments or the scenario: one line naming what was wrong, exit code 2, nothing started.
+Owns the command line (python-can's -i/-c/-b, ``--nodes``, ``--scenario``, ``--period``,
+``--duration``) and running the emulator until SIGINT/SIGTERM (or ``--duration`` seconds of
+wall time). Prints the nodes, the bus and the bus load of the drives' default PDO set at
+start-up. Every error a user can cause (arguments, the scenario, the bus): one line on stderr
+naming the culprit, exit code 2, no traceback; all of them but a bus that dies while running are
+found before the bus is opened.
+
+Layering: drive_emulator may use protocol and gimbal_rt.model; its command line
+(drive_emulator/cli.py) may also import gimbal_rt.sim.scenario, the one reader of the scenario
+format. This module reads ``--scenario`` with it (so the file means here what it means to
+``gimbal-rt sim``) and takes into the :class:`EmulatorConfig` what concerns the drives: the
+seed, the initial ``q``/``qd``, ``[sensors]``, the ``[[fault]]`` entries, and the period (the
+scenario's cycle, ``gimbal_rt.sim.scenario.DT``). The rest of the file (controller, planner,
+goals, set-points) is the controller's business: checked by the reader, ignored here. The
+emulator library itself never imports gimbal_rt.sim.
 """
 
 from __future__ import annotations
@@ -17,19 +28,34 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
+from typing import NoReturn
+
+import can
 
 from drive_emulator.emulator import DriveEmulator, EmulatorConfig
-from drive_emulator.scenario import config_from_scenario
+from gimbal_rt.sim.scenario import DT, Scenario, load_scenario
 from protocol.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from protocol.busload import bus_load, format_load, pdo_frame_rates
 from protocol.eds import load_dictionary
 from protocol.pdo import default_layouts
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "emulator_config", "config_from_scenario", "MAX_DURATION"]
+
+#: Longest ``--duration`` (s of wall time, about 116 days). Beyond ~9e9 s the timer thread
+#: overflows (threading.TIMEOUT_MAX) and the process would run forever; a run that long is a typo.
+MAX_DURATION = 1e7
+DEFAULT_PERIOD = 1e-3
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr (exit 2), like every other error of the command."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="drive-emulator",
         description="Emulated CiA-402 servodrives (node id = axis) with the gimbal's physics "
                     "behind them, on a python-can bus.")
@@ -37,13 +63,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nodes", type=int, nargs="+", default=[1, 2, 3], metavar="ID",
                    help="node ids (= axes) to emulate (default 1 2 3)")
     p.add_argument("--scenario", type=Path, default=None,
-                   help="scenario TOML: seed, [initial] q and [[fault]] sensor faults")
-    p.add_argument("--period", type=float, default=1e-3,
-                   help="simulated seconds per SYNC (default 0.001)")
+                   help="scenario TOML (the format of gimbal-rt sim): the drives take its seed, "
+                        "[initial] q and qd, [sensors] and [[fault]] sensor faults, and run at "
+                        "its period")
+    p.add_argument("--period", type=float, default=None,
+                   help=f"simulated seconds per SYNC (default {DEFAULT_PERIOD:g}; with "
+                        "--scenario: the scenario's)")
     p.add_argument("--duration", type=float, default=None,
-                   help="exit after this many seconds of wall time (default: run until stopped)")
+                   help=f"exit after this many seconds of wall time (at most {MAX_DURATION:g}; "
+                        "default: run until stopped)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     return p
+
+
+def emulator_config(scenario: Scenario, nodes: Sequence[int] = (1, 2, 3)) -> EmulatorConfig:
+    """What ``scenario`` says about the drives' world, for the drives ``nodes``."""
+    return EmulatorConfig(nodes=tuple(nodes), period=DT, q0=scenario.q0, qd0=scenario.qd0,
+                          seed=scenario.seed, sensors=scenario.sensors,
+                          faults=tuple(scenario.faults))
+
+
+def config_from_scenario(path: str | Path, nodes: Sequence[int] = (1, 2, 3)) -> EmulatorConfig:
+    """Read the scenario at ``path`` (ScenarioError naming file and key) for the drives."""
+    return emulator_config(load_scenario(path), nodes)
+
+
+def _config(args: argparse.Namespace) -> EmulatorConfig:
+    """The emulator's config from the arguments; ValueError naming the culprit."""
+    if args.duration is not None and not 0.0 < args.duration <= MAX_DURATION:
+        raise ValueError(f"--duration: must be in (0, {MAX_DURATION:g}] s, got {args.duration}")
+    if args.scenario is None:
+        period = DEFAULT_PERIOD if args.period is None else args.period
+        return EmulatorConfig(nodes=tuple(args.nodes), period=period)
+    if args.period is not None and args.period != DT:
+        raise ValueError(f"--period: the scenario {args.scenario} runs at {DT:g} s per SYNC, "
+                         f"got {args.period:g} (leave --period out)")
+    return config_from_scenario(args.scenario, args.nodes)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -52,11 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         bus_cfg = bus_config_from_args(args)
-        cfg = EmulatorConfig(nodes=tuple(args.nodes), period=args.period)
-        if args.scenario is not None:
-            cfg = config_from_scenario(args.scenario, cfg)
-        if args.duration is not None and not args.duration > 0:
-            raise ValueError(f"--duration must be > 0 s, got {args.duration}")
+        cfg = _config(args)
         bus = open_bus(bus_cfg)
     except (ValueError, BusError) as exc:
         print(f"drive-emulator: error: {exc}", file=sys.stderr)
@@ -87,6 +138,11 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{emu.frames_in} frames in, {emu.frames_out} out, "
               f"{emu.internal_errors} internal errors", flush=True)
         return 1 if emu.internal_errors else 0
+    except (can.CanError, OSError) as exc:
+        # The bus failed under the running drives (interface down, adapter unplugged).
+        print(f"drive-emulator: error: bus {bus_cfg.interface} {bus_cfg.resolved_channel!r}: "
+              f"{exc}", file=sys.stderr)
+        return 2
     finally:
         bus.shutdown()
 

@@ -9,7 +9,7 @@ error register and 0x603F, the power state machine and what each state does to t
 Must not own the physics or the sensors (the emulator's :class:`Host` holds them and hands each
 SYNC's readings in) nor read a clock: time is the SYNC count, or ``now`` passed to ``tick``.
 
-SYNC semantics (DESIGN.md): the targets received since the previous SYNC take effect at the
+SYNC semantics (docs/design.md): the targets received since the previous SYNC take effect at the
 SYNC, the sensors are latched at the SYNC, the TPDOs go out right after, and the torque that
 :meth:`DriveNode.on_sync` returns is held over the period that follows.
 """
@@ -61,6 +61,8 @@ __all__ = ["DriveNode", "Host", "INJECTABLE_FAULTS"]
 log = logging.getLogger(__name__)
 
 INJECTABLE_FAULTS = (Emcy.OVER_TEMPERATURE, Emcy.FOLLOWING_ERROR, Emcy.OVER_SPEED)
+#: 0x1006 values accepted (us) besides 0: what real drives' SYNC units typically take.
+CYCLE_RANGE_US = (250, 100_000)
 _EMCY = struct.Struct("<HBIB")  # code, error register, SYNC counter, reserved
 _SUPPORTED_MODES = (Mode.NO_MODE, Mode.CSP, Mode.CST)
 _ST_OE = State.OPERATION_ENABLED
@@ -85,6 +87,12 @@ class Host(Protocol):
 
     def set_sensor_fault(self, axis: int, sensor: str, gain: float, offset: float,
                          drift: float) -> None: ...
+
+    def set_period(self, period: float) -> None:
+        """The master's cycle period (s, from 0x1006): the physics advances by it per SYNC."""
+        ...
+
+    def restart_physics(self) -> None: ...
 
 
 def _wrap32(x: int) -> int:
@@ -175,12 +183,14 @@ class DriveNode:
         self.S_VMAX, self.S_QST, self.S_SDT, self.S_STILL, self.S_FRT = (
             s(0x2020, i) for i in (1, 2, 3, 4, 5))
         self.S_SYNC = s(0x2030)
+        self.S_SWD = s(0x2031)
+        self.S_TRUE_Q = s(0x2041)
         self.sdo = SdoServer(store)
         self.sm = PowerStateMachine()
         self.cascade = PidCascade(CascadeGains(0.0, 0.0, 0.0, 0.0), host.period)
         self.nmt = NmtState.BOOTUP
         self.rpdos = [_Pdo(True, n) for n in (1, 2)]
-        self.tpdos = [_Pdo(False, n) for n in (1, 2)]
+        self.tpdos = [_Pdo(False, n) for n in (1, 2, 3)]  # TPDO3: the simulation's truth
         self.fault_code = 0
         self.transitions: list[int] = []  # every transition taken (diagnostics, tests)
         self.emcy_sent = 0
@@ -214,11 +224,9 @@ class DriveNode:
         h[0x1014] = self._hook_emcy_cob
         h[0x1016] = self._hook_consumer
         h[0x1017] = self._hook_heartbeat
-        for n in (1, 2):
-            h[RPDO_COMM + n - 1] = self._make_comm_hook(self.rpdos[n - 1])
-            h[TPDO_COMM + n - 1] = self._make_comm_hook(self.tpdos[n - 1])
-            h[RPDO_MAP + n - 1] = self._make_map_hook(self.rpdos[n - 1])
-            h[TPDO_MAP + n - 1] = self._make_map_hook(self.tpdos[n - 1])
+        for pdo in (*self.rpdos, *self.tpdos):
+            h[self._comm_base(pdo)] = self._make_comm_hook(pdo)
+            h[self._map_base(pdo)] = self._make_map_hook(pdo)
         h[0x6040] = self._hook_controlword
         h[0x6060] = self._hook_mode
         h[0x605A] = self._hook_quick_stop
@@ -226,6 +234,7 @@ class DriveNode:
         h[0x2001] = self._make_sensor_hook("position", 0x2001)
         h[0x2002] = self._make_sensor_hook("velocity", 0x2002)
         h[0x2010] = self._hook_gains
+        h[0x2040] = self._hook_restart
 
     def _hook_consumer(self, sub: int, value: Value) -> None:
         self.v[self.S_HBC] = value
@@ -352,9 +361,27 @@ class DriveNode:
         return hook
 
     def _hook_cycle(self, sub: int, value: Value) -> None:
-        if value not in (0, round(self.host.period * 1e6)):
-            raise SdoAbort(Abort.VALUE_INVALID,
-                           f"cycle period must be 0 or {round(self.host.period * 1e6)} us")
+        assert isinstance(value, int)
+        if value == 0:
+            return  # SYNC watchdog off; the physics keeps its period
+        lo, hi = CYCLE_RANGE_US
+        if value < lo:
+            raise SdoAbort(Abort.VALUE_LOW, f"cycle period must be 0 or {lo}..{hi} us")
+        if value > hi:
+            raise SdoAbort(Abort.VALUE_HIGH, f"cycle period must be 0 or {lo}..{hi} us")
+        if self.sm.powered and value != round(self.host.period * 1e6):
+            raise SdoAbort(Abort.STORE_STATE, "cycle period changes only with the power off")
+        self.host.set_period(value * 1e-6)
+
+    def period_changed(self) -> None:
+        """The host's period changed: the cascade's dt and the PDO timers in SYNCs follow."""
+        self.cascade.dt = self.host.period
+        for p in (*self.rpdos, *self.tpdos):
+            self._rebuild_pdo(p)
+
+    def _hook_restart(self, sub: int, value: Value) -> None:
+        if value == 1:
+            self.host.restart_physics()
 
     def _hook_emcy_cob(self, sub: int, value: Value) -> None:
         assert isinstance(value, int)
@@ -713,9 +740,10 @@ class DriveNode:
                     self._next_hb = now + hb * 1e-3
         if not self.sm.powered:
             return
-        cycle = int(v[self.S_CYCLE])
-        if (cycle and self.nmt == NmtState.OPERATIONAL and self._last_sync_t is not None
-                and now - self._last_sync_t > 1.5e-6 * cycle):
+        # SYNC watchdog: 0x2031 tenths of the period 0x1006 (both 0: off)
+        limit = int(v[self.S_CYCLE]) * int(v[self.S_SWD]) * 1e-7
+        if (limit and self.nmt == NmtState.OPERATIONAL and self._last_sync_t is not None
+                and now - self._last_sync_t > limit):
             self._last_sync_t = None
             self.fault(Emcy.SYNC_LOSS)
         hbc = int(v[self.S_HBC]) & 0xFFFF

@@ -30,6 +30,7 @@ from drive_emulator.cascade import factory_gains
 from drive_emulator.drive import DriveNode
 from drive_emulator.sensors import GimbalSensors, SensorConfig, SensorFault
 from gimbal_rt.model import GimbalParams, Plant
+from gimbal_rt.model.integrator import MAX_STEP
 from protocol.cia301 import HEARTBEAT, NMT, SDO_RX, SYNC, Emcy, ErrorRegister, NmtState
 from protocol.datatypes import Value
 from protocol.eds import load_dictionary
@@ -96,6 +97,8 @@ class DriveEmulator:
         self.frames_out = 0
         self.tx_hooks: list[Callable[[can.Message], None]] = []
         self._tau = [0.0, 0.0, 0.0]
+        #: Simulated time (s) of the SYNCs processed, never reset (the lockstep clock of tick).
+        self.sim_time = 0.0
         #: True state (q1, q2, q3, qd1, qd2, qd3) at the last SYNC, when the sensors latched it.
         self.latched: tuple[float, ...] = self.plant.state
         self._dispatch: dict[int, Callable[[bytes | bytearray], None]] = {}
@@ -149,9 +152,35 @@ class DriveEmulator:
         self.latched = self.plant.state
         for i in range(3):
             self._tau[i] = 0.0
+        for node in self._order:  # CSP: the cascades start bumpless from the restarted pose
+            node.cascade.reset()
+            node.v[node.S_TP] = node.scaling.position_from_si(cfg.q0[node.axis - 1])
 
     def cob_ids_changed(self) -> None:
         self._rebuild_dispatch()
+
+    def set_period(self, period: float) -> None:
+        """The master's cycle period (written to a node's 0x1006): the one physics period.
+
+        The gimbal is one body, so the last period written to any node holds for all three;
+        the plant, the sensors' velocity differencing, the cascades and the PDO timers follow.
+        Fault times of the scenario keep counting SYNCs at the new period.
+        """
+        if period == self.period:
+            return
+        self.period = float(period)
+        cfg = self.config
+        self.plant.dt = self.period
+        self.plant.substeps = (cfg.substeps if cfg.substeps is not None
+                               else max(1, math.ceil(self.period / MAX_STEP - 1e-9)))
+        self.sensors.set_dt(self.period)
+        for node in self._order:
+            node.period_changed()
+
+    def lockstep_tick(self) -> None:
+        """``tick`` at the simulated time: heartbeats and watchdogs on the SYNC clock (lockstep
+        in one process, where no wall clock may enter)."""
+        self.tick(self.sim_time)
 
     def set_sensor_fault(self, axis: int, sensor: str, gain: float, offset: float,
                          drift: float) -> None:
@@ -274,8 +303,10 @@ class DriveEmulator:
         tau = self._tau
         for node in self._order:
             i = node.axis - 1
+            node.v[node.S_TRUE_Q] = s[i]  # 0x2041, the simulation's truth (TPDO3 if mapped)
             tau[i] = node.on_sync(pc[i], qm[i], qdm[i])
         plant.step(tau)
+        self.sim_time += self.period
 
     # ------------------------------------------------------------------ diagnostics
     def nmt_states(self) -> dict[int, NmtState]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -147,6 +147,13 @@ class GimbalSensors:
         for i in range(3):
             self.motor_counts[i] = math.floor((float(q0[i]) - float(qd0[i]) * self._dt)
                                               * self._mcpr)
+
+    def set_dt(self, dt: float) -> None:
+        """A new sampling period (the velocity is a count difference per period)."""
+        self.config = replace(self.config, dt=float(dt))
+        self._dt = float(dt)
+        self._vres = self.config.velocity_resolution
+        self.set_faults(self._fault_specs)
 
     # ------------------------------------------------------------------ faults
     @property

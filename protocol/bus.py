@@ -5,7 +5,7 @@ Owns :class:`BusConfig` (interface, channel, bitrate: python-can's own names, as
 interfaces are used by this project: ``socketcan`` (vcan0/can0 on the gateway), ``virtual``
 (in one process) and ``udp_multicast`` (separate processes on a machine without kernel CAN).
 udp_multicast is refused outside a private network namespace holding nothing but loopback
-(``unshare -rn``, see DESIGN.md): its datagrams would otherwise leave the machine.
+(``unshare -rn``, see docs/design.md): its datagrams would otherwise leave the machine.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ __all__ = ["BusConfig", "BusError", "open_bus", "add_bus_arguments", "bus_config
            "in_private_netns", "UDP_MULTICAST_GROUP"]
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
-UDP_MULTICAST_GROUP = "239.74.163.2"  # IPv4 group: DESIGN.md routes 224.0.0.0/4 via lo
+UDP_MULTICAST_GROUP = "239.74.163.2"  # IPv4 group: docs/design.md routes 224.0.0.0/4 via lo
 DEFAULT_CHANNEL = {"socketcan": "vcan0", "virtual": "gimbal", "udp_multicast": UDP_MULTICAST_GROUP}
 
 

@@ -1,6 +1,6 @@
 """CANopen application layer (CiA 301) constants this project's bus uses.
 
-Owns the predefined connection set of DESIGN.md (COB-IDs per node), NMT commands and states,
+Owns the predefined connection set of docs/design.md (COB-IDs per node), NMT commands and states,
 SDO command specifiers and abort codes, EMCY error codes and error-register bits, and the
 transmission-type ranges of PDOs. Data only; no behaviour beyond tiny pure helpers.
 """
@@ -13,7 +13,7 @@ __all__ = [
     "NMT", "SYNC", "EMCY", "TPDO1", "RPDO1", "TPDO2", "RPDO2", "TPDO3", "RPDO3", "TPDO4",
     "RPDO4", "SDO_TX", "SDO_RX", "HEARTBEAT", "cob_id", "split_cob_id",
     "NmtCommand", "NmtState", "SdoCs", "Abort", "ABORT_TEXT", "Emcy", "ErrorRegister",
-    "COB_INVALID", "COB_NO_RTR", "COB_EXTENDED", "EMCY_REGISTER",
+    "COB_INVALID", "COB_NO_RTR", "COB_EXTENDED", "EMCY_REGISTER", "EMCY_TEXT", "emcy_text",
     "SYNC_TYPES_MAX", "TT_EVENT_MANUFACTURER", "TT_EVENT_PROFILE", "valid_transmission_type",
 ]
 
@@ -187,6 +187,29 @@ EMCY_REGISTER: dict[Emcy, int] = {
     Emcy.FOLLOWING_ERROR: ErrorRegister.PROFILE,
     Emcy.SYNC_LOSS: ErrorRegister.COMMUNICATION | ErrorRegister.PROFILE,
 }
+
+
+EMCY_TEXT: dict[Emcy, str] = {
+    Emcy.RESET: "error reset",
+    Emcy.OVER_TEMPERATURE: "excess temperature, drive",
+    Emcy.HEARTBEAT: "heartbeat lost",
+    Emcy.COMMUNICATION: "left NMT operational with the power stage on",
+    Emcy.PDO_LENGTH: "PDO not processed: length error",
+    Emcy.PDO_LENGTH_EXCEEDED: "PDO length exceeded",
+    Emcy.SYNC_LENGTH: "unexpected SYNC data length",
+    Emcy.RPDO_TIMEOUT: "RPDO timeout",
+    Emcy.OVER_SPEED: "over-speed",
+    Emcy.FOLLOWING_ERROR: "following error",
+    Emcy.SYNC_LOSS: "SYNC lost",
+}
+
+
+def emcy_text(code: int) -> str:
+    """The meaning of an EMCY error code ("manufacturer-specific" if not one of ours)."""
+    try:
+        return EMCY_TEXT[Emcy(code)]
+    except ValueError:
+        return "unknown error code"
 
 
 # PDO transmission types (0x14xx:02 / 0x18xx:02).

@@ -197,6 +197,8 @@ def path_to(state: State, target: State) -> Command | None:
             return None
         return Command.DISABLE_VOLTAGE
     if target is State.READY_TO_SWITCH_ON:
+        if state in (State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE):
+            return None  # no commanded transition: the drive moves on by itself (1, 14)
         if state in (State.SWITCHED_ON, State.OPERATION_ENABLED):
             return Command.SHUTDOWN
         return path_to(state, State.SWITCH_ON_DISABLED) or Command.SHUTDOWN

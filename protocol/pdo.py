@@ -1,7 +1,7 @@
 """PDO layouts and their fast codecs, read from the EDS so both ends share one definition.
 
 Owns: the 32-bit mapping entry (index, sub-index, bit length), a PDO's communication and
-mapping parameters as a frozen :class:`PdoLayout`, the default set of the EDS (DESIGN.md ids:
+mapping parameters as a frozen :class:`PdoLayout`, the default set of the EDS (docs/design.md ids:
 RPDO1 controlword + target torque, TPDO1 position + velocity actual on every SYNC, TPDO2
 statusword + torque actual on change with an event timer), and the precompiled ``struct``
 codec of a mapping. Byte-aligned mappings of whole objects only (no bit fields, no dummy

@@ -37,19 +37,23 @@ def test_runs_and_prints_the_bus_load() -> None:
     (["--period", "0.5"], "period must be in"),
     (["-b", "5"], "bitrate"),
     (["--scenario", "/nonexistent.toml"], "/nonexistent.toml: cannot read"),
+    (["--scenario", "scenarios/table-4-2.toml", "--period", "0.002"], "--period: the scenario"),
+    (["--duration", "nan"], "--duration: must be in (0, 1e+07] s"),
 ])
 def test_bad_arguments_exit_2_naming_the_problem(args: list[str], words: str) -> None:
     r = _run(args)
     assert r.returncode == 2
     assert words in r.stderr and "drive-emulator: error:" in r.stderr
+    assert len(r.stderr.splitlines()) == 1 and "Traceback" not in r.stderr
 
 
 def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text("seed = 1\n[[fault]]\naxis = 1\nsensor = 'position'\nstart = 1.0\n"
-                   "end = 2.0\ngian = 0.5\n")
+    bad.write_text("duration = 3.0\nseed = 1\n[[fault]]\naxis = 1\nsensor = 'position'\n"
+                   "start = 1.0\nend = 2.0\ngian = 0.5\n")
     r = _run(["--scenario", str(bad)])
-    assert r.returncode == 2 and "fault[0].gian: unknown key" in r.stderr
+    assert r.returncode == 2 and f"{bad}: fault[0].gian: unknown key" in r.stderr
+    assert len(r.stderr.splitlines()) == 1 and "Traceback" not in r.stderr
 
 
 @pytest.mark.skipif(in_private_netns(), reason="needs the host's network namespace")

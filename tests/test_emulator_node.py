@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from test_emulator_support import Rig, SdoError, frames
 
-from drive_emulator.scenario import config_from_scenario
+from drive_emulator.cli import config_from_scenario
+from drive_emulator.emulator import EmulatorConfig
 from protocol.cia301 import Emcy
 from protocol.cia402 import State, decode_state
 
@@ -67,7 +68,7 @@ def test_reset_node_and_reset_communication() -> None:
 
 
 def test_remap_in_pre_operational_is_honoured() -> None:
-    with Rig() as rig:
+    with Rig(EmulatorConfig(q0=(0.0, 0.3, 0.0))) as rig:  # a position zero cannot fake
         w = rig.write
         w(2, 0x1800, 1, 0x80000182, "u32")
         w(2, 0x1A00, 0, 0, "u8")
@@ -81,7 +82,9 @@ def test_remap_in_pre_operational_is_honoured() -> None:
         assert [len(g) for g in got] == [0, 1, 0, 1]
         sw, pos, tq = struct.unpack("<HiH", got[1][0])
         assert decode_state(sw) is State.SWITCH_ON_DISABLED
-        assert pos == rig.emu.sensors.position_counts[1] or abs(pos) < 2000
+        # 0.3 rad in counts of the 2^18 encoder: 12516.45; measured 12516 (noise 0.42
+        # counts RMS, link 2 sinks ~1 count in the two SYNCs); bound 3 counts
+        assert abs(pos - 0.3 * 2**18 / (2 * math.pi)) <= 3
         assert frames(rig.log, 0x182) == []
 
 
@@ -163,7 +166,8 @@ def test_over_speed_is_detected_from_the_measured_velocity() -> None:
             rig.sync()
             n += 1
         assert rig.emu.nodes[3].fault_code == Emcy.OVER_SPEED
-        assert abs(rig.emu.sensors.qd_meas[2]) > 2.0 or abs(rig.emu.plant.qd[2]) > 1.9
+        # from the measured velocity (2.28 rad/s measured; the true one was 1.42)
+        assert abs(rig.emu.sensors.qd_meas[2]) > 2.0
         # the fault stays while the axis is still too fast, and resets once it slowed down
         rig.sync(300)
         rig.rpdo1(3, 0x80)
@@ -218,7 +222,7 @@ def test_sync_loss_after_1_5_periods() -> None:
         assert rig.emu.nodes[1].fault_code == Emcy.SYNC_LOSS
         assert rig.emu.nodes[2].fault_code == 0  # not enabled: nothing to protect
         with pytest.raises(SdoError):
-            rig.write(1, 0x1006, 0, 999, "u32")
+            rig.write(1, 0x1006, 0, 249, "u32")  # below the documented 250 us
 
 
 def test_heartbeat_consumer() -> None:
@@ -261,8 +265,9 @@ def test_sensor_fault_objects_act_on_the_reported_position() -> None:
 
 def test_scenario_faults_and_initial_state_reach_the_drives(tmp_path: Path) -> None:
     path = tmp_path / "s.toml"
-    path.write_text('name = "t"\nseed = 4\n[initial]\nq = [0.2, 0.0, 0.0]\n[[fault]]\naxis = 1\n'
-                    'sensor = "position"\nstart = 0.0\nend = 0.002\ngain = 0.5\n')
+    path.write_text('name = "t"\nduration = 1.0\nseed = 4\n[initial]\nq = [0.2, 0.0, 0.0]\n'
+                    '[[fault]]\naxis = 1\nsensor = "position"\nstart = 0.0\nend = 0.002\n'
+                    'gain = 0.5\n')
     cfg = config_from_scenario(path)
     assert cfg.seed == 4 and cfg.q0 == (0.2, 0.0, 0.0)
     with Rig(cfg) as rig:

@@ -108,7 +108,7 @@ ABORT_CASES = [
     ("REAL32 above limit", req(0x23, 0x2001, 1, struct.pack("<f", 25.0)), Abort.VALUE_HIGH),
     ("REAL32 NaN", req(0x23, 0x2010, 1, struct.pack("<f", float("nan"))), Abort.VALUE_INVALID),
     ("mode not supported", req(0x2F, 0x6060, 0, b"\x03"), Abort.VALUE_INVALID),
-    ("cycle period", req(0x23, 0x1006, 0, struct.pack("<I", 1234)), Abort.VALUE_INVALID),
+    ("cycle period", req(0x23, 0x1006, 0, struct.pack("<I", 100_001)), Abort.VALUE_HIGH),
     ("fault code", req(0x2B, 0x2000, 1, struct.pack("<H", 0x1234)), Abort.VALUE_INVALID),
     ("transmission type", req(0x2F, 0x1800, 2, b"\xfc"), Abort.VALUE_INVALID),
     ("COB-ID while valid", req(0x23, 0x1800, 1, struct.pack("<I", 0x190)), Abort.VALUE_INVALID),

@@ -34,7 +34,11 @@ def _lockstep(channel: str, cfg: EmulatorConfig | None = None,
     emu = DriveEmulator(_buses[-1], cfg)
     printed: list[str] = []
     _buses.append(can.Bus(interface="virtual", channel=channel))
-    master = Cia402Master(mcfg, bus=_buses[-1], pump=emu.poll, report=printed.append)
+
+    def pump() -> None:
+        emu.poll()
+        emu.lockstep_tick()  # heartbeats on the SYNC clock
+    master = Cia402Master(mcfg, bus=_buses[-1], pump=pump, report=printed.append)
     return master, emu, printed
 
 
@@ -98,17 +102,27 @@ def test_fault_is_reported_and_the_walk_recovers() -> None:
         master.sync()
     assert master.state(2) is State.FAULT
     assert master.state(1) is State.OPERATION_ENABLED
-    master._enable()
+    assert master.health() == "node 2: EMCY 0x8400 (over-speed), error register 0x21"
+    assert not master.enabled
+    master.enable()  # non-blocking: fault reset and the walk, carried by the next cycles
+    cycles = 0
+    while not master.enabled and cycles < 100:
+        master.send_torques([0.0] * 3)
+        master.sync()
+        cycles += 1
+    assert master.enabled and cycles > 1
     assert emu.nodes[2].state is State.OPERATION_ENABLED
+    assert master.health() is None
     assert master.faults[-1].code == 0  # the drive's error-reset EMCY
 
 
 def test_errors_name_the_node() -> None:
     master, _emu, _ = _lockstep("fb-err", EmulatorConfig(nodes=(1, 2)))
-    with pytest.raises(MasterError, match=r"node\(s\) \[3\] sent no boot-up"):
+    with pytest.raises(MasterError, match=r"node 3, boot, 0x703 boot-up: none"):
         master.start()
     master2, _e2, _ = _lockstep("fb-err2")
-    with pytest.raises(MasterError, match="SDO abort 0x06090030"):
+    with pytest.raises(MasterError, match=r"node 1, write, 0x6060:00 Modes of operation: "
+                       r"SDO abort 0x06090030 \(invalid value for parameter\)"):
         master2.sdo_write(1, 0x6060, 0, 3)
 
 
@@ -120,7 +134,7 @@ def test_real_time_against_a_serving_emulator() -> None:
     thread = threading.Thread(target=emu.serve, args=(stop,), daemon=True)
     thread.start()
     master = Cia402Master(MasterConfig(bus=BusConfig("virtual", "fb-rt"), cycle=period,
-                                       timeout=1.0), report=None)
+                                       timeout=1.0, tpdo_timeout=1.0), report=None)
     try:
         master.start()
         for _ in range(50):

@@ -1,8 +1,12 @@
-"""The fieldbus as the cycle's hardware interface: SYNC, TPDOs in, RPDOs out.
+"""The fieldbus as the cycle's hardware interface: SYNC, TPDOs in, RPDOs out, drive health.
 
 Owns :class:`FieldbusHardware`, the adapter from :class:`gimbal_rt.hardware.Hardware` to the
 CiA-402 master. Must not import drive_emulator (the master cannot tell emulated drives from real
 ones); the simulated truth, where there is one, comes from an optional callable.
+
+Position targets (mode CSP, the drives' own cascade closing the loop): a master started with
+``MasterConfig(mode=Mode.CSP)`` takes :meth:`FieldbusHardware.write_positions` instead of
+:meth:`FieldbusHardware.write`; ``position_mode`` says which one the hardware takes.
 """
 
 from __future__ import annotations
@@ -12,19 +16,24 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gimbal_rt.fieldbus.master import Cia402Master
+from gimbal_rt.fieldbus.master import Cia402Master, FrameTap
 
 __all__ = ["FieldbusHardware"]
 
 
 class FieldbusHardware:
-    """``read`` sends SYNC and collects the TPDO1s; ``write`` sends the RPDO1 torques."""
+    """``read`` sends SYNC and collects the TPDO1s; ``write`` sends the RPDO torques (CST) and
+    ``write_positions`` the RPDO position targets (CSP)."""
 
     def __init__(self, master: Cia402Master,
                  truth: Callable[[], tuple[float, ...]] | None = None) -> None:
         self.master = master
         self.q_meas = master.q  # the master updates these lists in place at every sync()
         self.qd_meas = master.qd
+        self.fresh = master.fresh
+        #: Torque each drive reports applying (N m, TPDO2: on change, at most every 10 ms).
+        self.tau_actual = master.tau_actual
+        self.position_mode = master.csp
         self._truth = truth
 
     def read(self, k: int) -> None:
@@ -33,8 +42,37 @@ class FieldbusHardware:
     def write(self, tau: Sequence[float] | NDArray[np.float64]) -> None:
         self.master.send_torques(tau)
 
+    def write_positions(self, q_ref: Sequence[float] | NDArray[np.float64]) -> None:
+        """Position targets (rad) for the drives' cascades; they act from the next SYNC on."""
+        self.master.send_positions(q_ref)
+
     def truth(self) -> tuple[float, ...] | None:
         return self._truth() if self._truth is not None else None
+
+    def health(self) -> str | None:
+        return self.master.health()
+
+    def quick_stop(self) -> None:
+        self.master.quick_stop()
+
+    def enable(self) -> None:
+        self.master.enable()
+
+    @property
+    def enabled(self) -> bool:
+        return self.master.enabled
+
+    def drive_states(self) -> tuple[str, ...]:
+        return self.master.drive_states()
+
+    @property
+    def frame_tap(self) -> FrameTap | None:
+        """Called for every frame sent and received (monotonic s, id, data, is_rx); O(1)."""
+        return self.master.frame_tap
+
+    @frame_tap.setter
+    def frame_tap(self, tap: FrameTap | None) -> None:
+        self.master.frame_tap = tap
 
     @property
     def torque_quantum(self) -> tuple[float, ...]:

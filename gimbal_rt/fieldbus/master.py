@@ -1,11 +1,23 @@
 """A minimal CiA-402 master for the service: boots the drives, configures them, runs the cycle.
 
-Owns the master side of the bus contract (DESIGN.md "CAN"): NMT boot of the nodes, a small
-expedited SDO client, reading the scaling (0x6076, 0x608F, 0x6090, 0x6091) at start-up and
-never assuming it, mapping the PDOs from the EDS (RPDO1, TPDO1, TPDO2 as the EDS defines them),
-mode CST, the walk to OPERATION ENABLED, then per cycle: SYNC out, the TPDO1s in (positions
-and velocities in SI), the RPDOs out (torques in SI converted to per mille). It prints the bus
+Owns the master side of the bus contract (docs/design.md "CAN"): NMT boot of the nodes, a small
+expedited SDO client, the start-up checks (every node boots once, is the device the EDS
+describes), reading the scaling (0x6076, 0x608F, 0x6090, 0x6091) at start-up and never assuming
+it, writing the cycle period it runs at (0x1006), mapping the PDOs from the EDS (CST: RPDO1
+controlword + target torque; CSP: RPDO2 controlword + target position; TPDO1, TPDO2), the walk
+to OPERATION ENABLED, then per cycle: SYNC out, the TPDO1s in (positions and velocities in SI),
+the RPDOs out (torques in SI converted to per mille, or positions to counts). It prints the bus
 load of the configured cycle at start-up.
+
+Drive health, watched every cycle at O(frames): heartbeat consumer for every node (loss after
+``heartbeat_factor`` x the producer time, on the master's own time base: the SYNC count in
+lockstep with a pump, CLOCK_MONOTONIC otherwise, never the controller's clock), TPDO2
+statusword, EMCY, TPDO1 freshness (``max_missed`` in a row), boot-up of a node that restarted.
+The first cause is latched in :meth:`Cia402Master.health` until :meth:`Cia402Master.enable`.
+:meth:`quick_stop` and :meth:`enable` only set the controlwords the next RPDOs carry; the walks
+progress in :meth:`sync` from the statuswords. One blocking part, by choice: ``enable`` redoes
+the SDO configuration of a drive that booted again before its walk (a few ms; it is called
+when nothing is controlled, the drives quick-stopped or faulted).
 
 Must not import ``drive_emulator``: the master cannot tell an emulated drive from a real one.
 Lockstep: give ``pump`` (e.g. an embedded emulator's ``poll``) and every wait becomes "let the
@@ -16,10 +28,12 @@ master waits on the bus in real time, up to its timeouts.
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import can
 import numpy as np
@@ -38,6 +52,7 @@ from protocol.cia301 import (
     SYNC,
     Abort,
     NmtCommand,
+    emcy_text,
 )
 from protocol.cia402 import Command, Mode, State, command_word, decode_state, path_to
 from protocol.eds import Dictionary, load_dictionary
@@ -50,37 +65,80 @@ from protocol.pdo import (
     compile_codec,
     layout_from_dictionary,
 )
-from protocol.scaling import Scaling
+from protocol.scaling import INT32_MAX, Scaling
 
-__all__ = ["MasterConfig", "MasterError", "Cia402Master", "DriveFault"]
+__all__ = ["MasterConfig", "MasterError", "Cia402Master", "DriveFault", "FrameTap"]
 
 log = logging.getLogger(__name__)
 _EMCY = struct.Struct("<HB5s")
+_SDO_HEAD = struct.Struct("<BHB")
+
+#: Called for every frame sent and received: (CLOCK_MONOTONIC s, arbitration id, data, is_rx).
+FrameTap = Callable[[float, int, bytes, bool], None]
+
+# Phases of the master (what the controlwords of the next RPDOs do).
+_OFF, _ENABLING, _ENABLED, _STOPPING, _DISABLED = range(5)
+_CW_QUICK_STOP = command_word(Command.QUICK_STOP)
+_CW_DISABLE = command_word(Command.DISABLE_VOLTAGE)
+_UNPOWERED = (State.SWITCH_ON_DISABLED, State.NOT_READY_TO_SWITCH_ON, State.FAULT,
+              State.READY_TO_SWITCH_ON)
 
 
-class MasterError(RuntimeError):
-    """The drives could not be brought up or answered wrongly; the message says which and why."""
+def _label(state: State | None) -> str:
+    return state.label if state is not None else "UNKNOWN"
+
+
+class MasterError(ValueError):
+    """The drives could not be brought up or answered wrongly; the message names node, step and
+    object. A ValueError: a user-caused failure (wiring, node ids, drives off), so the CLI turns
+    it into one line on stderr and exit code 2. ``abort``: the SDO abort code, if that was it."""
+
+    def __init__(self, message: str, abort: int | None = None) -> None:
+        super().__init__(message)
+        self.abort = abort
 
 
 @dataclass(frozen=True)
 class MasterConfig:
     bus: BusConfig = BusConfig()
     nodes: tuple[int, ...] = (1, 2, 3)
-    cycle: float = 1e-3  # s between SYNCs
+    cycle: float = 1e-3  # s between SYNCs (written to the drives' 0x1006)
+    mode: int = Mode.CST  # CST (10): torques; CSP (8): position targets, the drives' cascade
     heartbeat_ms: int = 100  # drives' heartbeat producer time
+    heartbeat_factor: float = 3.0  # heartbeat lost after this many producer times
+    max_missed: int = 3  # TPDO1s missing in a row that stop the drives
     rpdo_deadline_ms: int = 0  # drives fault when RPDOs stop for this long (0: off)
-    timeout: float = 0.5  # s, real-time waits (SDO answer, boot-up, TPDO1 in a cycle)
-    enable_cycles: int = 50  # cycles allowed for the walk to OPERATION ENABLED
+    sync_watchdog: bool = True  # False: 0x2031 = 0 (a lockstep master cannot keep the rate)
+    truth_pdo: bool = False  # emulated drives: TPDO3 with the simulated true position (0x2041)
+    timeout: float = 0.5  # s, real-time waits of the start-up (SDO answer, boot-up)
+    tpdo_timeout: float | None = None  # s a cycle waits for its TPDO1s (None: half a cycle)
+    dup_window: float = 0.05  # s listened after boot-ups / first SDO answers for duplicates
+    enable_timeout: float = 1.0  # s (of cycles) allowed for the walk to OPERATION ENABLED
 
     def __post_init__(self) -> None:
-        if not self.nodes or not all(1 <= n <= 127 for n in self.nodes):
+        if not self.nodes or not all(isinstance(n, int) and 1 <= n <= 127 for n in self.nodes):
             raise ValueError(f"fieldbus.nodes: node ids 1..127, got {self.nodes!r}")
+        if len(set(self.nodes)) != len(self.nodes):
+            raise ValueError(f"fieldbus.nodes: node ids must be distinct, got {self.nodes!r}")
         if not 1e-4 <= self.cycle <= 0.1:
             raise ValueError(f"fieldbus.cycle: expected 0.0001..0.1 s, got {self.cycle!r}")
+        if self.mode not in (Mode.CST, Mode.CSP):
+            raise ValueError(f"fieldbus.mode: expected 10 (CST) or 8 (CSP), got {self.mode!r}")
         if not 0 <= self.heartbeat_ms <= 65535 or not 0 <= self.rpdo_deadline_ms <= 65535:
             raise ValueError("fieldbus.heartbeat_ms / rpdo_deadline_ms: expected 0..65535 ms")
-        if not self.timeout > 0:
-            raise ValueError(f"fieldbus.timeout: expected > 0 s, got {self.timeout!r}")
+        if not self.heartbeat_factor >= 1.0:
+            raise ValueError(f"fieldbus.heartbeat_factor: expected >= 1, got "
+                             f"{self.heartbeat_factor!r}")
+        if not (isinstance(self.max_missed, int) and self.max_missed >= 1):
+            raise ValueError(f"fieldbus.max_missed: expected an integer >= 1, got "
+                             f"{self.max_missed!r}")
+        for name in ("timeout", "enable_timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"fieldbus.{name}: expected > 0 s, got {getattr(self, name)!r}")
+        if self.tpdo_timeout is not None and not self.tpdo_timeout > 0:
+            raise ValueError(f"fieldbus.tpdo_timeout: expected > 0 s, got {self.tpdo_timeout!r}")
+        if not self.dup_window >= 0:
+            raise ValueError(f"fieldbus.dup_window: expected >= 0 s, got {self.dup_window!r}")
 
 
 @dataclass(frozen=True)
@@ -92,50 +150,110 @@ class DriveFault:
 
 
 class Cia402Master:
-    """The master of ``config.nodes`` (node id = axis) on ``bus`` (opened from config if None)."""
+    """The master of ``config.nodes`` (node id = axis) on ``bus`` (opened from config if None).
+
+    ``clock``: the time base of the heartbeat consumer (default: the SYNC count x cycle with a
+    ``pump``, CLOCK_MONOTONIC without).
+    """
 
     def __init__(self, config: MasterConfig | None = None, bus: can.BusABC | None = None,
                  pump: Callable[[], object] | None = None,
-                 report: Callable[[str], None] | None = print) -> None:
+                 report: Callable[[str], None] | None = print,
+                 clock: Callable[[], float] | None = None) -> None:
         self.config = cfg = config if config is not None else MasterConfig()
         self.bus = bus if bus is not None else open_bus(cfg.bus)
         self._own_bus = bus is None
         self._pump = pump
         self._report = report
+        self._clock = clock
         self.nodes = cfg.nodes
-        self._index = {n: i for i, n in enumerate(cfg.nodes)}
-        self.dictionaries: dict[int, Dictionary] = {n: load_dictionary(n) for n in cfg.nodes}
+        n = len(cfg.nodes)
+        self._index = {node: i for i, node in enumerate(cfg.nodes)}
+        self.dictionaries: dict[int, Dictionary] = {x: load_dictionary(x) for x in cfg.nodes}
         self.scaling: dict[int, Scaling] = {}
-        self.statusword = [0] * len(cfg.nodes)
-        self.torque_actual = [0] * len(cfg.nodes)
-        self.faults: list[DriveFault] = []
+        self.csp = cfg.mode == Mode.CSP
+        self.statusword = [0] * n
+        self.torque_actual = [0] * n  # per mille of 0x6076 (TPDO2)
+        self.tau_actual = [0.0] * n  # N m (TPDO2: on change, at most every inhibit time)
+        self.faults: deque[DriveFault] = deque(maxlen=256)
         self.booted: set[int] = set()
-        self.q = [0.0] * len(cfg.nodes)
-        self.qd = [0.0] * len(cfg.nodes)
-        self.fresh = [False] * len(cfg.nodes)  # TPDO1 of this cycle received
+        self.q = [0.0] * n
+        self.qd = [0.0] * n
+        self.fresh = [False] * n  # TPDO1 of this cycle received
+        self.q_true = [math.nan] * n  # simulated true position (TPDO3, truth_pdo only)
+        self._true_fresh = [not cfg.truth_pdo] * n
         self.missed = 0  # TPDO1s that did not arrive in their cycle
+        self.k = 0  # SYNCs sent
         self.load: BusLoad | None = None
+        #: Called for every frame sent and received (the MCAP /can/frames channel); O(1).
+        self.frame_tap: FrameTap | None = None
         self._sync = can.Message(arbitration_id=SYNC, data=b"", is_extended_id=False)
-        self._rpdo = [can.Message(arbitration_id=0x200 + n, data=bytearray(4),
-                                  is_extended_id=False) for n in cfg.nodes]
-        self._rpdo_st = struct.Struct("<Hh")
+        self._rpdo_st = struct.Struct("<Hi" if self.csp else "<Hh")
+        self._rpdo = [can.Message(arbitration_id=(0x300 if self.csp else 0x200) + x,
+                                  data=bytearray(self._rpdo_st.size), is_extended_id=False)
+                      for x in cfg.nodes]
         self._tpdo1: dict[int, tuple[int, struct.Struct]] = {}
         self._tpdo2: dict[int, tuple[int, struct.Struct]] = {}
-        self._pos_f = [0.0] * len(cfg.nodes)
-        self._vel_f = [0.0] * len(cfg.nodes)
-        self._nm_per = [0.0] * len(cfg.nodes)
-        self._cw = [0] * len(cfg.nodes)  # controlword each RPDO1 carries
+        self._tpdo3: dict[int, tuple[int, struct.Struct]] = {}
+        self._pos_f = [0.0] * n
+        self._vel_f = [0.0] * n
+        self._nm_per = [0.0] * n
+        self._pos_raw = [0] * n  # last position actual, counts (CSP hold target)
+        self._target = [0] * n  # per mille (CST) or counts (CSP) the next RPDOs carry
+        self._cw = [0] * n  # controlword each RPDO carries
+        self._state: list[State | None] = [None] * n
+        self._phase = _OFF
+        self._cause: str | None = None
+        self._miss_run = [0] * n
+        self._hb_t = [0.0] * n
+        self._hb_lost = [False] * n  # heartbeat lost (until the next one): state unknown
+        self._hb_limit = cfg.heartbeat_factor * cfg.heartbeat_ms * 1e-3
+        self._rebooted: set[int] = set()
+        self._boots = [0] * n  # boot-ups counted during start-up (duplicates)
+        self._stray_sdo = [0] * n  # SDO answers nobody waited for (duplicates)
+        self._walk_end = 0
+        self._tpdo_wait = (cfg.tpdo_timeout if cfg.tpdo_timeout is not None
+                           else 0.5 * cfg.cycle)
+        self.tx_errors = 0
 
     def close(self) -> None:
         if self._own_bus:
             self.bus.shutdown()
 
+    # ------------------------------------------------------------------ time
+    def now(self) -> float:
+        """The master's own time base (s) for the heartbeat consumer."""
+        if self._clock is not None:
+            return self._clock()
+        if self._pump is not None:
+            return self.k * self.config.cycle
+        return time.monotonic()
+
     # ------------------------------------------------------------------ frames
+    def _tx(self, msg: can.Message) -> None:
+        tap = self.frame_tap
+        if tap is not None:
+            tap(time.monotonic(), msg.arbitration_id, bytes(msg.data), False)
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.tx_errors += 1
+            if self._cause is None:
+                self._cause = f"bus: send of 0x{msg.arbitration_id:03X} failed: {exc}"
+
     def _send(self, cob: int, data: bytes | bytearray) -> None:
-        self.bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        self._tx(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            tap = self.frame_tap
+            if tap is not None:
+                tap(time.monotonic(), msg.arbitration_id, bytes(msg.data), True)
+        return msg
 
     def _handle(self, msg: can.Message) -> None:
-        """Bookkeeping of every frame the master sees (TPDOs, EMCY, boot-up)."""
+        """Bookkeeping of every frame the master sees (TPDOs, EMCY, heartbeats, SDO answers)."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return
         cob = msg.arbitration_id
@@ -144,6 +262,7 @@ class Cia402Master:
             i, st = t1
             if len(msg.data) >= st.size:
                 pos, vel = st.unpack_from(msg.data)
+                self._pos_raw[i] = pos
                 self.q[i] = pos * self._pos_f[i]
                 self.qd[i] = vel * self._vel_f[i]
                 self.fresh[i] = True
@@ -152,210 +271,516 @@ class Cia402Master:
         if t2 is not None:
             i, st = t2
             if len(msg.data) >= st.size:
-                self.statusword[i], self.torque_actual[i] = st.unpack_from(msg.data)
+                sw, tq = st.unpack_from(msg.data)
+                self.torque_actual[i] = tq
+                self.tau_actual[i] = tq / self._nm_per[i] if self._nm_per[i] else 0.0
+                if sw != self.statusword[i] or self._state[i] is None:
+                    self.statusword[i] = sw
+                    self._on_state(i, decode_state(sw))
+            return
+        t3 = self._tpdo3.get(cob)
+        if t3 is not None:
+            i, st = t3
+            if len(msg.data) >= st.size:
+                self.q_true[i] = st.unpack_from(msg.data)[0]
+                self._true_fresh[i] = True
             return
         node = cob & 0x7F
-        if node in self._index:
-            if cob - node == EMCY and len(msg.data) == 8:
-                code, reg, data = _EMCY.unpack(msg.data)
-                self.faults.append(DriveFault(node, code, reg, data))
-                log.warning("fieldbus: node %d EMCY 0x%04X register 0x%02X", node, code, reg)
-            elif cob - node == HEARTBEAT and bytes(msg.data) == b"\x00":
-                self.booted.add(node)
+        i = self._index.get(node, -1)
+        if i < 0:
+            return
+        function = cob - node
+        if function == HEARTBEAT and len(msg.data) >= 1:
+            self._hb_t[i] = self.now()
+            self._hb_lost[i] = False
+            if msg.data[0] == 0:
+                self._on_boot(node, i)
+        elif function == EMCY and len(msg.data) == 8:
+            code, reg, data = _EMCY.unpack(msg.data)
+            self.faults.append(DriveFault(node, code, reg, data))
+            log.warning("fieldbus: node %d EMCY 0x%04X register 0x%02X", node, code, reg)
+            if code and self._phase in (_ENABLED, _STOPPING) and self._cause is None:
+                self._cause = (f"node {node}: EMCY 0x{code:04X} ({emcy_text(code)}), "
+                               f"error register 0x{reg:02X}")
+        elif function == SDO_TX:
+            self._stray_sdo[i] += 1
 
-    def _wait(self, pred: Callable[[can.Message], bool], what: str) -> can.Message:
+    def _on_boot(self, node: int, i: int) -> None:
+        self.booted.add(node)
+        self._boots[i] += 1
+        if self._phase != _OFF:
+            # the drive restarted: its configuration is gone (enable() redoes it)
+            self._rebooted.add(node)
+            self._state[i] = None
+            if self._cause is None:
+                self._cause = f"node {node}: boot-up seen (the drive restarted)"
+
+    def _on_state(self, i: int, st: State | None) -> None:
+        self._state[i] = st
+        if (self._phase == _ENABLED and st is not State.OPERATION_ENABLED
+                and self._cause is None):
+            label = st.label if st is not None else "an unknown state"
+            self._cause = (f"node {self.nodes[i]}: drive left OPERATION ENABLED ({label}, "
+                           f"statusword 0x{self.statusword[i]:04X})")
+
+    def _wait(self, pred: Callable[[can.Message], bool], what: str,
+              timeout: float | None = None) -> can.Message:
         """The first frame matching ``pred`` (others are booked on the way); MasterError if none."""
         if self._pump is not None:
             self._pump()
-            while (msg := self.bus.recv(0.0)) is not None:
+            while (msg := self._recv(0.0)) is not None:
                 if pred(msg):
                     return msg
                 self._handle(msg)
-            raise MasterError(f"no {what} (lockstep: the drives did not answer)")
-        end = time.monotonic() + self.config.timeout
+            raise MasterError(f"{what}: no answer (lockstep: the drive did not answer)")
+        limit = self.config.timeout if timeout is None else timeout
+        end = time.monotonic() + limit
         while (left := end - time.monotonic()) > 0:
-            msg = self.bus.recv(left)
+            msg = self._recv(left)
             if msg is None:
                 break
             if pred(msg):
                 return msg
             self._handle(msg)
-        raise MasterError(f"no {what} within {self.config.timeout} s")
+        raise MasterError(f"{what}: no answer within {limit:g} s")
+
+    def _listen(self, seconds: float) -> None:
+        """Book every frame for ``seconds`` (lockstep: what is there now)."""
+        if self._pump is not None:
+            self._pump()
+            while (msg := self._recv(0.0)) is not None:
+                self._handle(msg)
+            return
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            msg = self._recv(left)
+            if msg is not None:
+                self._handle(msg)
 
     def _drain(self) -> None:
         if self._pump is not None:
             self._pump()
-        while (msg := self.bus.recv(0.0)) is not None:
+        while (msg := self._recv(0.0)) is not None:
             self._handle(msg)
 
     # ------------------------------------------------------------------ SDO client
-    def sdo_read(self, node: int, index: int, sub: int) -> int:
-        entry = self.dictionaries[node].entry(index, sub)
-        self._send(SDO_RX + node, bytes((0x40,)) + struct.pack("<HB", index, sub) + bytes(4))
-        r = self._wait(lambda m: m.arbitration_id == SDO_TX + node and len(m.data) == 8,
-                       f"SDO answer from node {node} for 0x{index:04X}:{sub:02X}")
-        self._check(node, index, sub, r.data)
-        if r.data[0] & 0xE3 != 0x43:
-            raise MasterError(f"node {node} 0x{index:04X}:{sub:02X}: not an expedited upload")
-        size = 4 - ((r.data[0] >> 2) & 3)
-        value = entry.dtype.decode(bytes(r.data[4:4 + size]))
-        if not isinstance(value, int):
-            raise MasterError(f"node {node} 0x{index:04X}:{sub:02X} is not an integer")
-        return value
+    def _what(self, node: int, index: int, sub: int, step: str) -> str:
+        try:
+            name = self.dictionaries[node].entry(index, sub).name
+        except KeyError:
+            name = "not in the EDS"
+        return f"node {node}, {step}, 0x{index:04X}:{sub:02X} {name}"
 
-    def sdo_write(self, node: int, index: int, sub: int, value: int) -> None:
-        entry = self.dictionaries[node].entry(index, sub)
-        data = entry.dtype.encode(value)
-        cs = 0x23 | (4 - len(data)) << 2
-        self._send(SDO_RX + node, bytes((cs,)) + struct.pack("<HB", index, sub)
-                   + data.ljust(4, b"\0"))
-        r = self._wait(lambda m: m.arbitration_id == SDO_TX + node and len(m.data) == 8,
-                       f"SDO answer from node {node} for 0x{index:04X}:{sub:02X}")
-        self._check(node, index, sub, r.data)
-        if r.data[0] != 0x60:
-            raise MasterError(f"node {node} 0x{index:04X}:{sub:02X}: unexpected SDO answer")
-
-    @staticmethod
-    def _check(node: int, index: int, sub: int, data: bytes | bytearray) -> None:
+    def _sdo(self, node: int, request: bytes, index: int, sub: int, step: str) -> bytes:
+        what = self._what(node, index, sub, step)
+        self._send(SDO_RX + node, request)
+        cob = SDO_TX + node
+        r = self._wait(lambda m: m.arbitration_id == cob, what)
+        data = bytes(r.data)
+        if len(data) != 8:
+            raise MasterError(f"{what}: SDO answer of {len(data)} bytes (CiA 301: 8)")
+        if data[0] == 0x80 or data[0] >> 5 in (2, 3):
+            _c, idx, sx = _SDO_HEAD.unpack_from(data)
+            if (idx, sx) != (index, sub):
+                raise MasterError(
+                    f"{what}: an SDO answer for 0x{idx:04X}:{sx:02X} came instead: two devices "
+                    f"answer as node {node}, or a late answer to an earlier request")
         if data[0] == 0x80:
             code = struct.unpack_from("<I", data, 4)[0]
             try:
                 text = ABORT_TEXT[Abort(code)]
             except ValueError:
                 text = "unknown abort code"
-            raise MasterError(f"node {node} refused 0x{index:04X}:{sub:02X}: "
-                              f"SDO abort 0x{code:08X} ({text})")
+            raise MasterError(f"{what}: SDO abort 0x{code:08X} ({text})", abort=code)
+        return data
+
+    def sdo_read(self, node: int, index: int, sub: int, step: str = "read") -> int:
+        entry = self.dictionaries[node].entry(index, sub)
+        data = self._sdo(node, bytes((0x40,)) + _SDO_HEAD.pack(0, index, sub)[1:] + bytes(4),
+                         index, sub, step)
+        if data[0] & 0xE3 != 0x43:
+            raise MasterError(f"{self._what(node, index, sub, step)}: not an expedited upload "
+                              f"(command byte 0x{data[0]:02X})")
+        size = 4 - ((data[0] >> 2) & 3)
+        value = entry.dtype.decode(data[4:4 + size])
+        if not isinstance(value, int):
+            raise MasterError(f"{self._what(node, index, sub, step)}: not an integer")
+        return value
+
+    def sdo_write(self, node: int, index: int, sub: int, value: int, step: str = "write") -> None:
+        entry = self.dictionaries[node].entry(index, sub)
+        data = entry.dtype.encode(value)
+        cs = 0x23 | (4 - len(data)) << 2
+        r = self._sdo(node, bytes((cs,)) + _SDO_HEAD.pack(0, index, sub)[1:]
+                      + data.ljust(4, b"\0"), index, sub, step)
+        if r[0] != 0x60:
+            raise MasterError(f"{self._what(node, index, sub, step)}: unexpected SDO answer "
+                              f"(command byte 0x{r[0]:02X})")
 
     # ------------------------------------------------------------------ start-up
-    def start(self) -> BusLoad:
-        """Boot, configure, enable. Returns (and prints) the bus load of the cycle."""
+    def start(self, enable: bool = True) -> BusLoad:
+        """Boot, check, configure, enable. Returns (and prints) the bus load of the cycle.
+
+        ``enable`` False: stop before the walk, the drives operational (NMT) but disabled, the
+        heartbeats watched; :meth:`enable` then walks them to OPERATION ENABLED with the
+        following ``sync`` / ``send_*`` calls (the control cycle's BOOTING does so, in its
+        own cycles: no gap in the SYNCs between the walk and the first controlled cycle).
+        MasterError naming node, step and object on any failure; the drives are left disabled.
+        """
+        try:
+            return self._start(enable)
+        except MasterError:
+            self._leave_disabled()
+            raise
+
+    def _start(self, enable: bool = True) -> BusLoad:
         cfg = self.config
-        self._send(NMT, bytes((NmtCommand.RESET_COMMUNICATION, 0)))
-        end_cycles = 20
-        for _ in range(end_cycles):
-            self._drain()
-            if self.booted >= set(self.nodes):
-                break
-            if self._pump is None:
-                time.sleep(cfg.timeout / end_cycles)
-        missing = sorted(set(self.nodes) - self.booted)
-        if missing:
-            raise MasterError(f"node(s) {missing} sent no boot-up after NMT reset communication")
+        self._boot()
         layouts: list[PdoLayout] = []
         for node in self.nodes:
-            i = self._index[node]
-            r = self.sdo_read
-            sc = Scaling.from_objects(r(node, 0x6076, 0), (r(node, 0x608F, 1), r(node, 0x608F, 2)),
-                                      (r(node, 0x6090, 1), r(node, 0x6090, 2)),
-                                      (r(node, 0x6091, 1), r(node, 0x6091, 2)))
-            self.scaling[node] = sc
-            self._pos_f[i] = sc.rad_per_count
-            self._vel_f[i] = sc.rad_s_per_unit
-            self._nm_per[i] = 1e6 / sc.rated_torque_mnm
-            self.sdo_write(node, 0x1006, 0, round(cfg.cycle * 1e6))
-            self.sdo_write(node, 0x1017, 0, cfg.heartbeat_ms)
-            layouts = self._map_pdos(node)
-            self.sdo_write(node, 0x6060, 0, Mode.CST)
-            if self.sdo_read(node, 0x6061, 0) != Mode.CST:
-                raise MasterError(f"node {node} did not take mode 10 (CST)")
+            self._identify(node)
+        self._check_duplicates("identify", "0x1000:00 Device type",
+                               "SDO answers to one request")
+        for node in self.nodes:
+            layouts = self._configure(node)
         self.load = bus_load(pdo_frame_rates(layouts, len(self.nodes), cfg.cycle,
                                              heartbeat_ms=cfg.heartbeat_ms), cfg.bus.bitrate)
         if self._report is not None:
             self._report(format_load(self.load, f"fieldbus bus load, {cfg.cycle * 1e3:g} ms cycle"))
         self._send(NMT, bytes((NmtCommand.START, 0)))
-        self._enable()
+        now = self.now()
+        for i in range(len(self.nodes)):
+            self._hb_t[i] = now
+            self._cw[i] = _CW_DISABLE
+        if not enable:
+            self._phase = _DISABLED
+            return self.load
+        self._begin_walk()
+        while self._phase == _ENABLING:
+            self._send_rpdos()
+            self.sync()
+        if self._phase != _ENABLED:
+            raise MasterError(self._cause or "enable: the walk to OPERATION ENABLED stopped")
         return self.load
 
+    def _boot(self) -> None:
+        """NMT reset communication; every node must send exactly one boot-up."""
+        cfg = self.config
+        # Frames from before (a boot-up at the drives' power-on, a previous run) are not ours.
+        while self.bus.recv(0.0) is not None:
+            pass
+        for i in range(len(self.nodes)):
+            self._boots[i] = 0
+            self._stray_sdo[i] = 0
+        self.booted.clear()
+        self._send(NMT, bytes((NmtCommand.RESET_COMMUNICATION, 0)))
+        if self._pump is not None:
+            self._drain()
+        else:
+            end = time.monotonic() + cfg.timeout
+            while not self.booted >= set(self.nodes) and (left := end - time.monotonic()) > 0:
+                msg = self._recv(left)
+                if msg is not None:
+                    self._handle(msg)
+            self._listen(cfg.dup_window)  # a second device answering as one of ours
+        missing = [n for n in self.nodes if n not in self.booted]
+        if missing:
+            wait = "lockstep: nothing answered" if self._pump is not None else \
+                f"within {cfg.timeout:g} s"
+            raise MasterError(
+                f"node {missing[0]}, boot, 0x{HEARTBEAT + missing[0]:03X} boot-up: none {wait} "
+                f"after NMT reset communication (missing: {', '.join(map(str, missing))}; "
+                f"is the drive powered, on this bus, with this node id?)")
+        self._check_duplicates("boot", "boot-up", "boot-ups for one NMT reset communication",
+                               self._boots, 1)
+
+    def _check_duplicates(self, step: str, obj: str, what: str,
+                          counts: list[int] | None = None, expected: int = 0) -> None:
+        if counts is None:
+            self._listen(self.config.dup_window)
+            counts = self._stray_sdo
+        for i, node in enumerate(self.nodes):
+            if counts[i] > expected:
+                raise MasterError(f"node {node}, {step}, {obj}: {counts[i] + (expected == 0)} "
+                                  f"{what}: two devices answer as node {node}")
+
+    def _identify(self, node: int) -> None:
+        want = self.dictionaries[node].default(0x1000, 0)
+        got = self.sdo_read(node, 0x1000, 0, "identify")
+        if got != want:
+            raise MasterError(f"{self._what(node, 0x1000, 0, 'identify')}: the device says "
+                              f"0x{got:08X}, the EDS 0x{int(want):08X}: not the drive the EDS "
+                              f"describes")
+
+    def _configure(self, node: int) -> list[PdoLayout]:
+        """Scaling, cycle period, heartbeat, PDO mapping and mode of one node (pre-operational)."""
+        cfg = self.config
+        i = self._index[node]
+
+        def r(index: int, sub: int) -> int:
+            return self.sdo_read(node, index, sub, "scaling")
+        try:
+            sc = Scaling.from_objects(r(0x6076, 0), (r(0x608F, 1), r(0x608F, 2)),
+                                      (r(0x6090, 1), r(0x6090, 2)), (r(0x6091, 1), r(0x6091, 2)))
+        except ValueError as exc:
+            if isinstance(exc, MasterError):
+                raise
+            raise MasterError(f"node {node}, scaling, 0x6076..0x6091: {exc}") from None
+        self.scaling[node] = sc
+        self._pos_f[i] = sc.rad_per_count
+        self._vel_f[i] = sc.rad_s_per_unit
+        self._nm_per[i] = 1e6 / sc.rated_torque_mnm
+        w = self.sdo_write
+        w(node, 0x1006, 0, round(cfg.cycle * 1e6), "configure")
+        if not cfg.sync_watchdog:
+            w(node, 0x2031, 0, 0, "configure")
+        w(node, 0x1017, 0, cfg.heartbeat_ms, "configure")
+        layouts = self._map_pdos(node)
+        w(node, 0x6060, 0, cfg.mode, "mode")
+        shown = self.sdo_read(node, 0x6061, 0, "mode")
+        if shown != cfg.mode:
+            raise MasterError(f"{self._what(node, 0x6061, 0, 'mode')}: shows {shown}, not the "
+                              f"mode {cfg.mode} written to 0x6060")
+        return layouts
+
     def _map_pdos(self, node: int) -> list[PdoLayout]:
-        """Write RPDO1, TPDO1, TPDO2 as the EDS defines them (the CiA 301 procedure)."""
+        """Write the PDOs as the EDS defines them (the CiA 301 procedure): CST RPDO1 or CSP
+        RPDO2 (the other RPDO invalid), TPDO1, TPDO2."""
         d = self.dictionaries[node]
+        i = self._index[node]
+        w = self.sdo_write
         out = []
-        for receive, number in ((True, 1), (False, 1), (False, 2)):
+        rx_used = 2 if self.csp else 1
+        rx_unused = 1 if self.csp else 2
+        unused = layout_from_dictionary(d, True, rx_unused)
+        w(node, RPDO_COMM + rx_unused - 1, 1, unused.cob_id | COB_INVALID, "map")
+        pdos = [(True, rx_used), (False, 1), (False, 2)]
+        if self.config.truth_pdo:
+            pdos.append((False, 3))
+        for receive, number in pdos:
             lay = layout_from_dictionary(d, receive, number)
+            if receive or number == 3:
+                lay = replace(lay, valid=True)
             comm = (RPDO_COMM if receive else TPDO_COMM) + number - 1
             mapping = (RPDO_MAP if receive else TPDO_MAP) + number - 1
-            self.sdo_write(node, comm, 1, lay.cob_id | COB_INVALID)
-            self.sdo_write(node, comm, 2, lay.transmission_type)
+            w(node, comm, 1, lay.cob_id | COB_INVALID, "map")
+            w(node, comm, 2, lay.transmission_type, "map")
             if not receive:
-                self.sdo_write(node, comm, 3, lay.inhibit_time)
-                self.sdo_write(node, comm, 5, lay.event_timer)
+                w(node, comm, 3, lay.inhibit_time, "map")
+                w(node, comm, 5, lay.event_timer, "map")
             elif self.config.rpdo_deadline_ms:
-                self.sdo_write(node, comm, 5, self.config.rpdo_deadline_ms)
-            self.sdo_write(node, mapping, 0, 0)
+                w(node, comm, 5, self.config.rpdo_deadline_ms, "map")
+            w(node, mapping, 0, 0, "map")
             for k, obj in enumerate(lay.objects, start=1):
-                self.sdo_write(node, mapping, k, obj.value)
-            self.sdo_write(node, mapping, 0, len(lay.objects))
-            self.sdo_write(node, comm, 1, lay.cob_id)
+                w(node, mapping, k, obj.value, "map")
+            w(node, mapping, 0, len(lay.objects), "map")
+            w(node, comm, 1, lay.cob_id, "map")
             st = compile_codec(lay.objects, d)
-            i = self._index[node]
+            where = f"node {node}, map, 0x{mapping:04X}"
             if receive:
-                if [o.index for o in lay.objects] != [0x6040, 0x6071]:
-                    raise MasterError(f"node {node}: RPDO1 must map controlword + target torque")
+                want = [0x6040, 0x607A] if self.csp else [0x6040, 0x6071]
+                if [o.index for o in lay.objects] != want:
+                    raise MasterError(f"{where}: {lay.name} must map controlword + target "
+                                      f"{'position' if self.csp else 'torque'} (EDS)")
                 self._rpdo[i].arbitration_id = lay.cob_id
             elif number == 1:
                 if [o.index for o in lay.objects] != [0x6064, 0x606C]:
-                    raise MasterError(f"node {node}: TPDO1 must map position + velocity actual")
+                    raise MasterError(f"{where}: TPDO1 must map position + velocity actual")
                 self._tpdo1[lay.cob_id] = (i, st)
+            elif number == 3:
+                if [o.index for o in lay.objects] != [0x2041]:
+                    raise MasterError(f"{where}: TPDO3 must map the simulated true position")
+                self._tpdo3[lay.cob_id] = (i, st)
             else:
+                if [o.index for o in lay.objects] != [0x6041, 0x6077]:
+                    raise MasterError(f"{where}: TPDO2 must map statusword + torque actual")
                 self._tpdo2[lay.cob_id] = (i, st)
             out.append(lay)
         return out
 
-    def state(self, node: int) -> State | None:
-        return decode_state(self.statusword[self._index[node]])
+    def _leave_disabled(self) -> None:
+        """After a failed start-up: every drive disabled (best effort, never raises)."""
+        try:
+            if self._phase != _OFF:
+                for i in range(len(self._cw)):
+                    self._cw[i] = _CW_DISABLE
+                self._phase = _DISABLED
+                self._send_rpdos()
+                self._tx(self._sync)
+                self._drain()
+            self._send(NMT, bytes((NmtCommand.PRE_OPERATIONAL, 0)))
+            self._drain()
+        except Exception:  # the failure being reported matters more than this one
+            log.exception("fieldbus: disabling the drives after a failed start-up")
+        self._phase = _OFF
 
-    def _enable(self) -> None:
-        """Walk every node to OPERATION ENABLED by RPDO controlword, one command per cycle."""
-        zero = [0.0] * len(self.nodes)
-        for _ in range(self.config.enable_cycles):
+    # ------------------------------------------------------------------ health and state
+    def state(self, node: int) -> State | None:
+        return self._state[self._index[node]]
+
+    def health(self) -> str | None:
+        """None while all is well, else the first cause seen (latched until ``enable``)."""
+        return self._cause
+
+    @property
+    def enabled(self) -> bool:
+        """Every drive in OPERATION ENABLED and following the targets sent."""
+        if self._phase != _ENABLED:
+            return False
+        for st in self._state:
+            if st is not State.OPERATION_ENABLED:
+                return False
+        return True
+
+    def drive_states(self) -> tuple[str, ...]:
+        """The CiA-402 state per node from its last statusword; "UNKNOWN (heartbeat lost)"
+        for a node whose heartbeat is lost (its last statusword says nothing any more)."""
+        lost = self._hb_lost
+        return tuple("UNKNOWN (heartbeat lost)" if lost[i] else _label(s)
+                     for i, s in enumerate(self._state))
+
+    def quick_stop(self) -> None:
+        """CiA-402 quick stop on every axis, then disable voltage; carried by the next RPDOs."""
+        if self._phase == _OFF:
+            return
+        self._phase = _STOPPING
+        self._advance()
+
+    def enable(self) -> None:
+        """Fault reset, re-configuration of drives that booted again, the walk to OPERATION
+        ENABLED, progressing with each ``sync``. Never raises: a failure becomes the cause."""
+        if self._phase == _OFF or self._phase == _ENABLING or (
+                self._cause is None and self.enabled):
+            return
+        self._cause = None
+        for i in range(len(self._miss_run)):
+            self._miss_run[i] = 0
+        try:
+            for node in sorted(self._rebooted):
+                self._identify(node)
+                self._configure(node)
+                self._send(NMT, bytes((NmtCommand.START, node)))
+                self._rebooted.discard(node)
+        except MasterError as exc:
+            self._cause = str(exc)
+            return
+        self._begin_walk()
+
+    def _begin_walk(self) -> None:
+        self._phase = _ENABLING
+        self._walk_end = self.k + max(1, math.ceil(self.config.enable_timeout
+                                                   / self.config.cycle - 1e-9))
+        self._advance()
+
+    def _advance(self) -> None:
+        """The controlwords of the next RPDOs, from the phase and the latest statuswords."""
+        phase = self._phase
+        if phase == _ENABLED or phase == _OFF:
+            return
+        cw = self._cw
+        states = self._state
+        if phase == _ENABLING and self._cause is not None:
+            phase = self._phase = _STOPPING  # a drive lost or restarted during the walk
+        if phase == _ENABLING:
             done = True
-            for node in self.nodes:
-                i = self._index[node]
-                self.statusword[i] = self.sdo_read(node, 0x6041, 0)
-                st = decode_state(self.statusword[i])
+            for i, st in enumerate(states):
                 if st is State.OPERATION_ENABLED:
                     continue
                 done = False
                 cmd = path_to(st, State.OPERATION_ENABLED) if st is not None else None
                 if cmd is Command.FAULT_RESET:
                     # the drive acts on the rising edge of bit 7: low first, then high
-                    self._cw[i] = 0x0000 if self._cw[i] & 0x80 else 0x0080
+                    cw[i] = 0x0000 if cw[i] & 0x80 else 0x0080
                 elif cmd is not None:
-                    self._cw[i] = command_word(cmd)
+                    cw[i] = command_word(cmd)
             if done:
-                return
-            self.send_torques(zero)
-            self.sync()
-        bad = [n for n in self.nodes if self.state(n) is not State.OPERATION_ENABLED]
-        raise MasterError(f"node(s) {bad} not OPERATION ENABLED after "
-                          f"{self.config.enable_cycles} cycles (states: "
-                          f"{[str(self.state(n)) for n in bad]})")
+                self._phase = _ENABLED
+            elif self.k >= self._walk_end:
+                bad = [i for i, st in enumerate(states) if st is not State.OPERATION_ENABLED]
+                if self._cause is None:
+                    i = bad[0]
+                    others = "".join(f"; node {self.nodes[j]} {_label(states[j])}"
+                                     for j in bad[1:])
+                    self._cause = (f"node {self.nodes[i]}, enable, 0x6041:00 Statusword: "
+                                   f"{_label(states[i])} (0x{self.statusword[i]:04X}), not "
+                                   f"OPERATION ENABLED after {self.config.enable_timeout:g} s"
+                                   f"{others}")
+                self._phase = _STOPPING
+            return
+        if phase == _STOPPING:
+            all_off = True
+            for i, st in enumerate(states):
+                if st is State.OPERATION_ENABLED or st is State.QUICK_STOP_ACTIVE:
+                    cw[i] = _CW_QUICK_STOP
+                    all_off = False
+                else:
+                    cw[i] = _CW_DISABLE
+                    if st is State.SWITCHED_ON or st is State.FAULT_REACTION_ACTIVE:
+                        all_off = False
+            if all_off:
+                self._phase = _DISABLED
 
     # ------------------------------------------------------------------ the cycle
     def sync(self) -> tuple[list[float], list[float]]:
         """SYNC out, then the TPDO1s: (q, qd) of every node in SI (lists updated in place).
 
         A node whose TPDO1 does not come in time keeps its previous values (``fresh`` False
-        for it, ``missed`` counts it).
+        for it, ``missed`` counts it). Then the health checks and the walks' next step.
         """
+        handle = self._handle
+        recv = self._recv
+        while (msg := recv(0.0)) is not None:  # late frames of the last cycle: booked first
+            handle(msg)
         fresh = self.fresh
+        true_fresh = self._true_fresh
+        truth = self.config.truth_pdo
         for i in range(len(fresh)):
             fresh[i] = False
-        self.bus.send(self._sync)
-        handle = self._handle
-        recv = self.bus.recv
+            if truth:
+                true_fresh[i] = False
+        self.k += 1
+        self._tx(self._sync)
         if self._pump is not None:
             self._pump()
             while (msg := recv(0.0)) is not None:
                 handle(msg)
         else:
-            end = time.monotonic() + self.config.timeout
-            while not all(fresh) and (left := end - time.monotonic()) > 0:
+            end = time.monotonic() + self._tpdo_wait
+            while ((not all(fresh) or not all(true_fresh))
+                   and (left := end - time.monotonic()) > 0):
                 msg = recv(left)
                 if msg is not None:
                     handle(msg)
-        self.missed += len(fresh) - sum(fresh)
+        self._check(fresh)
+        self._advance()
         return self.q, self.qd
+
+    def _check(self, fresh: list[bool]) -> None:
+        """Per cycle: TPDO1s missing in a row, heartbeats (O(nodes), no allocation when well)."""
+        run = self._miss_run
+        limit = self.config.max_missed
+        watching = self._phase != _OFF
+        hb_limit = self._hb_limit
+        now = self.now() if hb_limit and watching else 0.0
+        for i, ok in enumerate(fresh):
+            if ok:
+                run[i] = 0
+                continue
+            self.missed += 1
+            run[i] += 1
+            if watching and run[i] >= limit and self._cause is None:
+                self._cause = f"node {self.nodes[i]}: {run[i]} TPDO1 missing in a row"
+        if hb_limit and watching:
+            for i, t in enumerate(self._hb_t):
+                if now - t <= hb_limit:
+                    continue
+                if not self._hb_lost[i]:
+                    self._hb_lost[i] = True
+                    self._state[i] = None  # unknown until it speaks again
+                if self._cause is None:
+                    self._cause = (f"node {self.nodes[i]}: heartbeat lost (none for "
+                                   f"{(now - t) * 1e3:.0f} ms, producer time "
+                                   f"{self.config.heartbeat_ms} ms)")
 
     @property
     def torque_quantum(self) -> tuple[float, ...]:
@@ -363,25 +788,60 @@ class Cia402Master:
         return tuple(1.0 / x if x > 0.0 else 0.0 for x in self._nm_per)
 
     def send_torques(self, tau: Sequence[float] | NDArray[np.float64]) -> None:
-        """RPDO1 to every node: its controlword + torque (N m -> per mille of 0x6076).
+        """CST: RPDO1 to every node, its controlword + torque (N m -> per mille of 0x6076).
 
-        Takes effect at the drives' next SYNC. A non-finite torque is sent as 0.
+        Takes effect at the drives' next SYNC. A non-finite torque is sent as 0; so is every
+        torque while the drives are not all enabled (a walk or a stop in progress).
         """
+        target = self._target
+        if self._phase == _ENABLED and not self.csp:
+            nm_per = self._nm_per
+            for i in range(len(target)):
+                x = tau[i] * nm_per[i]
+                target[i] = (0 if x != x else 32767 if x >= 32767 else -32768 if x <= -32768
+                             else round(x))
+        self._send_rpdos()
+
+    def send_positions(self, q_ref: Sequence[float] | NDArray[np.float64]) -> None:
+        """CSP: RPDO2 to every node, its controlword + target position (rad -> counts).
+
+        Takes effect at the drives' next SYNC, where each drive's cascade (gains 0x2010) closes
+        the loop on its own sensors. A non-finite target holds the last position measured; so
+        does every target while the drives are not all enabled.
+        """
+        if not self.csp:
+            raise RuntimeError("send_positions: the master runs mode CST (MasterConfig.mode)")
+        target = self._target
+        if self._phase == _ENABLED:
+            f = self._pos_f
+            for i in range(len(target)):
+                x = q_ref[i] / f[i]
+                target[i] = (self._pos_raw[i] if x != x else INT32_MAX if x >= INT32_MAX
+                             else -INT32_MAX - 1 if x <= -INT32_MAX - 1 else round(x))
+        self._send_rpdos()
+
+    def _send_rpdos(self) -> None:
         st = self._rpdo_st
         cw = self._cw
-        nm_per = self._nm_per
-        send = self.bus.send
+        target = self._target
+        if self._phase != _ENABLED:  # nothing is controlled: no torque, hold where it is
+            hold = self._pos_raw if self.csp else None
+            for i in range(len(target)):
+                target[i] = hold[i] if hold is not None else 0
         for i, msg in enumerate(self._rpdo):
-            x = tau[i] * nm_per[i]
-            p = 0 if x != x else 32767 if x >= 32767 else -32768 if x <= -32768 else round(x)
-            st.pack_into(msg.data, 0, cw[i], p)
-            send(msg)
+            st.pack_into(msg.data, 0, cw[i], target[i])
+            self._tx(msg)
 
     def shutdown(self) -> None:
-        """Zero torque, disable voltage, one cycle, then NMT pre-operational."""
+        """Zero torque, disable voltage (drives to SWITCH ON DISABLED), one cycle, then NMT
+        pre-operational."""
+        if self._phase == _OFF and not self._tpdo1:
+            return
         for i in range(len(self._cw)):
-            self._cw[i] = command_word(Command.DISABLE_VOLTAGE)
-        self.send_torques([0.0] * len(self._cw))
+            self._cw[i] = _CW_DISABLE
+        self._phase = _DISABLED
+        self._send_rpdos()
         self.sync()
+        self._phase = _OFF
         self._send(NMT, bytes((NmtCommand.PRE_OPERATIONAL, 0)))
         self._drain()

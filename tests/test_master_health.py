@@ -1,0 +1,250 @@
+"""Drive health on the master, acted on: heartbeat consumer, TPDO1 freshness, EMCY, a drive that
+restarts; quick stop and enable as non-blocking requests carried by the next cycles; the frame
+tap; the drives following the master's cycle period; mode CSP with the drives' own cascade.
+Lockstep on a python-can virtual bus against the real emulated drives (heartbeats on the SYNC
+clock through ``lockstep_tick``)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from drive_emulator.cascade import SETTLING_TIME
+from drive_emulator.emulator import DriveEmulator, EmulatorConfig
+from gimbal_rt.fieldbus import Cia402Master, MasterConfig
+from gimbal_rt.fieldbus.hardware import FieldbusHardware
+from gimbal_rt.model import Plant
+from protocol.cia301 import NmtState
+from protocol.cia402 import Mode, State
+
+_buses: list[can.BusABC] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_buses() -> Iterator[None]:
+    yield
+    while _buses:
+        _buses.pop().shutdown()
+
+
+def _rig(channel: str, cfg: EmulatorConfig | None = None, mcfg: MasterConfig | None = None
+         ) -> tuple[Cia402Master, DriveEmulator]:
+    _buses.append(can.Bus(interface="virtual", channel=channel))
+    emu = DriveEmulator(_buses[-1], cfg)
+
+    def pump() -> None:
+        emu.poll()
+        emu.lockstep_tick()
+    _buses.append(can.Bus(interface="virtual", channel=channel))
+    master = Cia402Master(mcfg, bus=_buses[-1], pump=pump, report=None)
+    master.start()
+    return master, emu
+
+
+def _cycle(master: Cia402Master, n: int = 1) -> None:
+    for _ in range(n):
+        master.sync()
+        master.send_torques((0.0, 0.0, 0.0))
+
+
+def test_healthy_drives_stay_healthy_with_heartbeats() -> None:
+    master, emu = _rig("h-ok")
+    _cycle(master, 1000)  # 1 s: ten heartbeats per node
+    assert master.health() is None and master.enabled
+    assert master.drive_states() == ("OPERATION ENABLED",) * 3
+    assert master.missed == 0
+
+
+def test_heartbeat_lost_after_three_producer_times() -> None:
+    master, emu = _rig("h-hb")
+    _cycle(master, 50)
+    master.sdo_write(2, 0x1017, 0, 0)  # node 2 stops producing (as if its CPU hung)
+    k0 = master.k
+    while master.health() is None and master.k - k0 < 1000:
+        _cycle(master)
+    # last heartbeat at most 100 ms before k0; loss declared past 3 x 100 ms after it
+    assert 200 <= master.k - k0 <= 301, master.k - k0
+    assert master.health() is not None
+    assert master.health().startswith("node 2: heartbeat lost (none for 30")  # type: ignore[union-attr]
+    assert master.health().endswith("producer time 100 ms)")  # type: ignore[union-attr]
+    # its last statusword says nothing any more: unknown, not "OPERATION ENABLED"
+    assert master.drive_states() == ("OPERATION ENABLED", "UNKNOWN (heartbeat lost)",
+                                      "OPERATION ENABLED")
+    assert not master.enabled
+    master.sdo_write(2, 0x1017, 0, 100)  # it speaks again: its state is known again
+    _cycle(master, 150)
+    assert master.drive_states()[1] != "UNKNOWN (heartbeat lost)"
+
+
+def test_start_without_enable_then_enable_walks_in_the_cycles() -> None:
+    """start(enable=False): drives up and disabled (no SYNC needed meanwhile); enable() walks
+    them to OPERATION ENABLED with the following cycles' sync / send_torques."""
+    _buses.append(can.Bus(interface="virtual", channel="h-boot"))
+    emu = DriveEmulator(_buses[-1])
+
+    def pump() -> None:
+        emu.poll()
+        emu.lockstep_tick()
+    _buses.append(can.Bus(interface="virtual", channel="h-boot"))
+    master = Cia402Master(bus=_buses[-1], pump=pump, report=None)
+    master.start(enable=False)
+    assert not master.enabled and master.health() is None
+    _cycle(master, 5)
+    assert set(emu.nmt_states().values()) == {NmtState.OPERATIONAL}
+    assert not master.enabled  # nothing walks until asked
+    master.enable()
+    k = 0
+    while not master.enabled and k < 60:
+        _cycle(master)
+        k += 1
+    # three transitions, each seen through TPDO2 (10 ms inhibit): 26 cycles measured
+    assert master.enabled and 3 <= k <= 52, k
+    assert master.drive_states() == ("OPERATION ENABLED",) * 3
+
+
+def test_three_tpdo1_missing_in_a_row() -> None:
+    master, emu = _rig("h-tpdo")
+    master.sdo_write(3, 0x1800, 1, 0x80000183)  # node 3's TPDO1 invalid: no more measurements
+    _cycle(master)
+    assert master.fresh == [True, True, False] and master.health() is None
+    _cycle(master)
+    assert master.health() is None
+    _cycle(master)
+    assert master.health() == "node 3: 3 TPDO1 missing in a row"
+    assert master.missed == 3
+
+
+def test_emcy_is_the_cause_and_quick_stop_walks_every_axis_to_disabled() -> None:
+    master, emu = _rig("h-qs", EmulatorConfig(q0=(0.0, 0.3, 0.0)))
+    master.sdo_write(1, 0x2000, 1, 0x4310)
+    _cycle(master)
+    assert master.health() == "node 1: EMCY 0x4310 (excess temperature, drive), error register 0x09"
+    sent = emu.frames_in
+    master.quick_stop()  # non-blocking: nothing on the bus yet
+    assert emu.frames_in == sent and not master.enabled
+    for _ in range(800):
+        _cycle(master)
+        if all(not n.sm.powered for n in emu.nodes.values()):
+            break
+    assert all(not n.sm.powered for n in emu.nodes.values())
+    for n in (2, 3):  # quick stop (11), then the ramp's end (12) to SWITCH ON DISABLED
+        assert emu.nodes[n].transitions[-2:] == [11, 12], emu.nodes[n].transitions
+        assert emu.nodes[n].state is State.SWITCH_ON_DISABLED
+    assert emu.nodes[1].state is State.FAULT
+    _cycle(master, 20)  # TPDO2 on change, at most every 10 ms
+    assert master.drive_states() == ("FAULT", "SWITCH ON DISABLED", "SWITCH ON DISABLED")
+    assert emu.torques == (0.0, 0.0, 0.0)
+
+
+def test_enable_reconfigures_a_drive_that_booted_again() -> None:
+    master, emu = _rig("h-boot")
+    _cycle(master, 5)
+    emu.nodes[2].on_nmt(0x81)  # node 2 resets (power glitch): boot-up, defaults, pre-operational
+    _cycle(master)
+    assert master.health() == "node 2: boot-up seen (the drive restarted)"
+    master.quick_stop()
+    _cycle(master, 300)
+    assert emu.nodes[2].nmt == NmtState.PRE_OPERATIONAL
+    master.enable()
+    assert master.health() is None
+    cycles = 0
+    while not master.enabled and cycles < 200:
+        _cycle(master)
+        cycles += 1
+    assert master.enabled, master.drive_states()
+    assert 1 < cycles < 100
+    node = emu.nodes[2]
+    assert node.nmt == NmtState.OPERATIONAL and node.state is State.OPERATION_ENABLED
+    assert node.store.get(0x6061) == Mode.CST and node.store.get(0x1006) == 1000
+    _cycle(master, 3)
+    assert master.fresh == [True, True, True] and master.health() is None
+
+
+def test_enable_with_a_drive_still_lost_keeps_the_cause() -> None:
+    master, emu = _rig("h-lost")
+    emu.nodes[1].on_nmt(0x02)  # node 1 NMT stopped: no PDOs, no SDO (a dead drive's silence)
+    _cycle(master, 3)
+    # stopped with its power stage on, the drive faults first (CiA 402 communication error)
+    assert master.health() == ("node 1: EMCY 0x8100 (left NMT operational with the power stage "
+                               "on), error register 0x11")
+    master.quick_stop()
+    _cycle(master, 50)
+    master.enable()
+    _cycle(master, 3)
+    assert master.health() == "node 1: 3 TPDO1 missing in a row"
+    assert not master.enabled
+
+
+def test_frame_tap_sees_every_frame() -> None:
+    master, emu = _rig("h-tap")
+    seen: list[tuple[int, bool]] = []
+    hw = FieldbusHardware(master)
+    hw.frame_tap = lambda t, cob, data, rx: seen.append((cob, rx))
+    before = emu.frames_out
+    hw.read(0)
+    hw.write((0.1, 0.0, 0.0))
+    tx = sorted(c for c, rx in seen if not rx)
+    rx = [c for c, rx in seen if rx]
+    assert tx == [0x080, 0x201, 0x202, 0x203]  # SYNC, then the three RPDO1s
+    assert {0x181, 0x182, 0x183} <= set(rx)
+    assert len(rx) == emu.frames_out - before  # every frame the drives sent, none twice
+    hw.frame_tap = None
+    hw.read(1)
+    assert len(seen) == len(tx) + len(rx)
+
+
+def test_drives_follow_the_masters_cycle_period() -> None:
+    # the drives boot with a 1 ms period; the master runs at 4 ms and writes it to 0x1006
+    master, emu = _rig("h-period", EmulatorConfig(q0=(0.1, 0.4, -0.2)),
+                       MasterConfig(cycle=4e-3))
+    assert emu.period == 4e-3 and emu.plant.dt == 4e-3
+    assert all(n.store.get(0x1006) == 4000 and n.cascade.dt == 4e-3 for n in emu.nodes.values())
+    ref = Plant(q0=(0.1, 0.4, -0.2), dt=4e-3)  # 4 RK4 steps of 1 ms per period
+    for _ in range(emu.plant.k):
+        ref.step((0.0, 0.0, 0.0))
+    assert ref.state == emu.plant.state
+    tau = (0.5, -0.3, 0.01)
+    applied = [round(t * 1e6 / 8300) * 8300 / 1e6 for t in tau]
+    master.send_torques(tau)
+    for _ in range(100):  # 0.4 s of simulated time
+        master.sync()
+        ref.step(applied)
+        master.send_torques(tau)
+    assert emu.plant.state == ref.state
+    assert emu.sim_time == pytest.approx(emu.k * 4e-3, abs=1e-9)
+    # the SYNC watchdog scales with the period: 1.5 x 4 ms
+    node = emu.nodes[1]
+    node._sync_seen = True  # a SYNC seen at the next tick's time
+    node.tick(100.0)
+    node.tick(100.0059)
+    assert node.state is State.OPERATION_ENABLED
+    node.tick(100.0061)
+    assert node.fault_code == 0x8700
+
+
+def test_csp_the_drives_cascade_closes_the_loop() -> None:
+    master, emu = _rig("h-csp", EmulatorConfig(q0=(0.0, 0.3, 0.0)), MasterConfig(mode=Mode.CSP))
+    hw = FieldbusHardware(master)
+    assert hw.position_mode
+    assert all(n.store.get(0x6061) == Mode.CSP for n in emu.nodes.values())
+    assert [emu.nodes[n].rpdos[0].valid for n in (1, 2, 3)] == [False] * 3  # RPDO1 off
+    assert [emu.nodes[n].rpdos[1].valid for n in (1, 2, 3)] == [True] * 3  # RPDO2 on
+    q_start = list(emu.plant.state[:3])
+    target = [0.05, 0.3, -0.04]
+    n_cycles = round(SETTLING_TIME[0] * 1.2 / 1e-3)
+    for _ in range(n_cycles):
+        hw.read(0)
+        hw.write_positions(target)
+    assert master.health() is None
+    s = emu.plant.state
+    # kp = 4 / t_s: a first-order position loop settles to 2 % of the step in t_s (cascade.py)
+    for i in range(3):
+        step = target[i] - q_start[i]
+        assert abs(s[i] - target[i]) <= 0.02 * abs(step) + 2e-4, (i, s[i])
+    # the bus load table counts RPDO2 (6 bytes) instead of RPDO1 (4 bytes): 3 x 16 bits more
+    assert master.load is not None
+    assert master.load.cyclic_nominal == pytest.approx(0.617 + 3 * 16 * 1000 / 1e6, abs=1e-3)
+    assert not math.isnan(hw.tau_actual[1])
