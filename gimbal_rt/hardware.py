@@ -1,19 +1,38 @@
 """The hardware interface of the control cycle: ``read`` -> (controller update) -> ``write``.
 
-Owns the contract between the 1 kHz cycle and whatever sits below it, as ros2_control's
-hardware interfaces do: the busless model (gimbal_rt.sim.hardware), the CiA-402 fieldbus master
-(gimbal_rt.fieldbus.hardware) on an embedded, emulated or real bus. The controller and the cycle
-cannot tell them apart. Must not know about controllers, references or logging.
+Owns the contract between the 1 kHz cycle (gimbal_rt.cycle) and whatever sits below it, as
+ros2_control's hardware interfaces do: the busless model (gimbal_rt.sim.hardware), the CiA-402
+fieldbus master (gimbal_rt.fieldbus.hardware) on an embedded, emulated or real bus. The
+controller and the cycle cannot tell them apart. Must not know about controllers, references or
+logging.
 
-Timing, the same for every implementation (DESIGN.md "One cycle"): ``read(k)`` is SYNC k, the
-measurements latched then; ``write(tau)`` hands over the torques computed from them, which act
-from SYNC k+1 on (one cycle of delay).
+Timing, the same for every implementation (docs/design.md "One cycle"): ``read(k)`` is SYNC k,
+the measurements latched then; ``write(tau)`` hands over the torques computed from them, which
+act from SYNC k+1 on (one cycle of delay).
+
+Health, the same for every implementation: ``fresh`` says per axis whether this cycle's
+measurement arrived (the cycle bridges a stale one); ``health()`` names the cause of a stop
+(None while all is well); ``quick_stop()`` and ``enable()`` only request (non-blocking), the
+hardware progresses with each read/write; ``enabled`` says when the drives follow torques
+again. Every call here is cheap: the cycle makes them every cycle.
+
+Optional, simulation only: ``q_clean`` / ``qd_clean`` (the fault-free sensors, for the FTC's
+open-loop estimation test) and ``sensors`` (the sensor model, for the summary).
+
+Optional, the drives' own cascade (mode "drive-pid", CiA-402 CSP): ``position_mode`` True,
+``write_positions(q_ref)`` instead of ``write(tau)`` (the targets act from the next SYNC on,
+where each drive closes its position/velocity cascade on its own sensors), and ``tau_actual``
+(N m per axis, updated in place: the torque the drives report applying since the last SYNC).
+A hardware without ``position_mode`` takes torques only.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
 
 __all__ = ["Hardware"]
 
@@ -22,17 +41,43 @@ class Hardware(Protocol):
     #: Measured joint angles (rad) and rates (rad/s) of the last ``read``, updated in place.
     q_meas: list[float]
     qd_meas: list[float]
-    #: Resolution (N m per axis) of the torques ``write`` can carry, None if exact.
-    torque_quantum: tuple[float, ...] | None
+    #: Per axis: the measurement of the last ``read`` arrived (False: the stale value is kept);
+    #: updated in place (the cycle keeps a reference to this list).
+    fresh: list[bool]
+
+    @property
+    def torque_quantum(self) -> tuple[float, ...] | None:
+        """Resolution (N m per axis) of the torques ``write`` can carry, None if exact."""
+
+    @property
+    def enabled(self) -> bool:
+        """True while every drive is in OPERATION ENABLED (follows the torques written)."""
 
     def read(self, k: int) -> None:
-        """SYNC ``k``: latch the sensors into ``q_meas`` / ``qd_meas``."""
+        """SYNC ``k``: latch the sensors into ``q_meas`` / ``qd_meas`` (and ``fresh``)."""
 
-    def write(self, tau: Sequence[float]) -> None:
+    def write(self, tau: Sequence[float] | NDArray[np.float64]) -> None:
         """The torques (N m) computed in this cycle; they act from the next SYNC on."""
 
     def truth(self) -> tuple[float, ...] | None:
-        """True (q, qd) at the last SYNC where the hardware is simulated, else None."""
+        """True (q1, q2, q3, qd1, qd2, qd3) at the last SYNC where the hardware is simulated,
+        else None."""
+
+    def health(self) -> str | None:
+        """None while all is well, else the cause of a stop naming node and reason
+        ("node 2: EMCY 0x4310 ...", "node 1: heartbeat lost", "node 3: 3 TPDO1 missing in a
+        row"). Cheap: called every cycle."""
+
+    def quick_stop(self) -> None:
+        """Request a CiA-402 quick stop on every axis, then disabled (non-blocking; carried by
+        the next reads/writes)."""
+
+    def enable(self) -> None:
+        """Request fault reset, re-configuration of a drive that booted again, and the walk
+        to OPERATION ENABLED (non-blocking; progresses with each read/write)."""
+
+    def drive_states(self) -> tuple[str, ...]:
+        """The CiA-402 state name per axis ("OPERATION ENABLED", "FAULT", ...)."""
 
     def close(self) -> None:
         """Release the hardware (zero torque, drives disabled where there are drives)."""

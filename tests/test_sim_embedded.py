@@ -66,19 +66,21 @@ def test_cli_refuses_contradictory_bus_options(capsys: pytest.CaptureFixture[str
     assert "either --bus none or a bus" in capsys.readouterr().err
 
 
-def test_drive_pid_over_the_bus_is_refused_clearly(tmp_path: Path,
-                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_drive_pid_runs_over_the_bus(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
     p = tmp_path / "pid.toml"
-    p.write_text('duration = 1.0\n[controller]\nmode = "drive-pid"\n')
-    assert main(["sim", str(p)]) == 2
-    assert "busless model only" in capsys.readouterr().err
+    p.write_text('duration = 0.5\n[controller]\nmode = "drive-pid"\n'
+                 '[[setpoint]]\nat = 0.0\nq = [0.1, 0.1, 0.1]\n')
+    assert main(["sim", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert '"mode": "drive-pid"' in out and '"bus": "fieldbus"' in out
 
 
 def _ftc_updates(runner: Any) -> list[tuple[int, int]]:
     return [(a.est_q.updates, a.est_qd.updates) for a in runner.controller.ftc.axes]
 
 
-def test_ftc_over_the_bus_knows_the_torque_quantum() -> None:
+def test_ftc_over_the_bus_knows_the_torque_quantum(monkeypatch: pytest.MonkeyPatch) -> None:
     """The drives apply whole per-mille torque steps (8.3 mN m); the controller rounds to them
     so that its observers are told the torque really applied. Told the float behind it, the
     FTC raises false alarms on link 2 on the fault-free Table 4.2 path."""
@@ -96,8 +98,8 @@ def test_ftc_over_the_bus_knows_the_torque_quantum() -> None:
         try:
             runner = SimRunner(sc, record=False, hardware=hw)
             assert hw.torque_quantum == pytest.approx((8.3e-3,) * 3)
-            if not aware:
-                runner.controller.set_torque_quantum(None)
+            if not aware:  # the cycle hands the controller what the hardware says: nothing
+                monkeypatch.setattr(type(hw), "torque_quantum", property(lambda self: None))
             runner.run()
             updates[aware] = _ftc_updates(runner)
         finally:

@@ -15,6 +15,7 @@ def test_plot_run_writes_tracking_torques_and_faults(tmp_path: Path) -> None:
                              "fault": [{"axis": 2, "sensor": "velocity", "start": 1.0,
                                         "offset": 0.1}]})
     res = SimRunner(sc).run()
+    assert res.record is not None
     files = plot_run(res.record, res.summary, tmp_path)
     assert [f.name for f in files] == ["tracking.png", "torques.png", "faults.png"]
     assert all(f.stat().st_size > 10_000 for f in files)

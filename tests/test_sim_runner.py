@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from gimbal_rt.cli import main
+from gimbal_rt.sim.hardware import ModelHardware
 from gimbal_rt.sim.record import COLUMNS, NCOL
 from gimbal_rt.sim.runner import SimRunner
 from gimbal_rt.sim.scenario import scenario_from_dict
@@ -28,13 +29,15 @@ def test_one_cycle_of_delay_between_torque_and_plant() -> None:
     runner = SimRunner(_sc(duration=0.05, controller={"mode": "lpv"},
                                setpoint=[{"at": 0.0, "q": [0.5, 0.0, 0.0]}]))
     applied: list[list[float]] = []
-    step = runner.hardware.plant.step
+    hw = runner.hardware
+    assert isinstance(hw, ModelHardware)
+    step = hw.plant.step
 
     def spy(tau: Any) -> None:
         applied.append([float(t) for t in tau])
         step(tau)
 
-    runner.hardware.plant.step = spy  # type: ignore[method-assign]
+    hw.plant.step = spy  # type: ignore[method-assign]
     rec = runner.run().record
     assert rec is not None
     assert applied[0] == [0.0, 0.0, 0.0]  # nothing commanded before SYNC 0
@@ -88,14 +91,16 @@ def test_goals_go_through_the_planner_and_report_their_error() -> None:
     s = SimRunner(sc).run().summary
     g0, g1 = s["goals"]
     assert g0["accepted"] and g0["error"] is None
-    assert g0["error_deg_at_arrive"] < 1.0
+    assert g0["error_deg_at_arrive"] < 0.0025  # 2x the 0.0012 deg measured
     assert not g1["accepted"] and "arrive" in g1["error"]
 
 
 def test_drive_pid_mode_runs_the_drives_cascade() -> None:
     s = SimRunner(_sc(duration=4.0, controller={"mode": "drive-pid"},
                           setpoint=[{"at": 0.0, "q": [0.3, 0.3, 0.3]}])).run().summary
-    assert all(a["settling_time_s"] is not None for a in s["axes"])
+    # 2x the settling times measured (2.90, 1.94, 1.44 s)
+    assert [a["settling_time_s"] <= lim for a, lim in zip(s["axes"], (5.8, 3.9, 2.9),
+                                                           strict=True)] == [True] * 3
     assert "ftc" not in s
 
 
@@ -108,7 +113,7 @@ def test_cli_sim_bus_none_prints_and_writes_the_summary(tmp_path: Path,
     printed = capsys.readouterr().out
     assert "overshoot" in printed and '"cycles": 10000' in printed
     s = json.loads(out.read_text())
-    assert s["cycles"] == 10000 and s["axes"][2]["overshoot_pct"] <= 1.0
+    assert s["cycles"] == 10000 and s["axes"][2]["overshoot_pct"] <= 0.001  # 2x 0.0004 %
     assert math.isfinite(s["realtime_factor"])
 
 

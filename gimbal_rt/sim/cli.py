@@ -1,17 +1,27 @@
-"""``gimbal-rt sim SCENARIO.toml``: run a scenario and print its summary (DESIGN.md CLI).
+"""``gimbal-rt sim SCENARIO.toml``: run a scenario and print its summary (docs/design.md CLI).
 
 Owns the ``sim`` sub-command: the loop of :mod:`gimbal_rt.sim.runner` on the busless model
 (``--bus none``), on the emulated drives behind the fieldbus master on an in-process python-can
 virtual bus (``--bus embedded``, the default), or on a real bus (``-i/-c``). Must not hold
 simulation logic.
+
+Everything a user can get wrong is checked before the bus is opened and the run starts: the
+options, that ``--summary`` can be written, the scenario, its gains file, and that the run's
+per-cycle record fits in the memory available.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from gimbal_rt.sim.scenario import Scenario
+    from gimbal_rt.synthesis.gains import Gains
 
 __all__ = ["register", "run"]
 
@@ -21,21 +31,66 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "sim", help="run a scenario (emulated drives + controller + planner), print its summary",
         description="Run SCENARIO.toml in lockstep (as fast as the CPU allows) and print the "
                     "summary. --bus none closes the loop on the model directly.")
-    p.add_argument("scenario", help="scenario file (TOML, see DESIGN.md)")
-    p.add_argument("--bus", choices=("none", "embedded"), default="embedded",
+    p.add_argument("scenario", help="scenario file (TOML, see docs/design.md)")
+    p.add_argument("--bus", choices=("none", "embedded", "external"), default="embedded",
                    help="none: no fieldbus; embedded (default): drives in-process on a "
-                        "python-can virtual bus")
+                        "python-can virtual bus; external: the drives already on the bus -i/-c "
+                        "(a drive-emulator process or real drives)")
     p.add_argument("-i", "--interface", help="python-can interface (drives on a real bus)")
     p.add_argument("-c", "--channel", help="python-can channel")
     p.add_argument("-b", "--bitrate", type=int, help="bit rate")
-    p.add_argument("--out", help="write the run as MCAP")
+    p.add_argument("--out", help="also write every cycle of the run as MCAP to this file "
+                                 "(gimbal-rt replay / report read it), on every --bus")
     p.add_argument("--summary", help="also write the summary as JSON to this file")
     p.add_argument("--realtime", action="store_true",
                    help="pace the cycles to the wall clock instead of lockstep")
     p.set_defaults(func=run)
 
 
+def _available_memory() -> int:
+    """Bytes of memory available to a new allocation (MemAvailable; else the free pages)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+
+
+def _check_memory(scenario: Scenario) -> None:
+    """Refuse a run whose per-cycle record cannot be held: found now, not as an out-of-memory
+    kill halfway through (the record is allocated lazily, one page at a time)."""
+    from gimbal_rt.sim.record import NCOL
+
+    need = scenario.cycles * NCOL * 8
+    have = _available_memory()
+    if need > have:
+        raise ValueError(f"{scenario.source}: duration: {scenario.duration:g} s needs a "
+                         f"{need / 1e9:.1f} GB per-cycle record, more than the "
+                         f"{have / 1e9:.1f} GB of memory available")
+
+
+def _load_gains(scenario: Scenario) -> Gains | None:
+    """The scenario's gains file, loaded now (None: the shipped gains, chosen by the runner)."""
+    from gimbal_rt.model import default_params
+    from gimbal_rt.synthesis.gains import load_gains
+
+    path = scenario.gains_file
+    if path is None:
+        return None
+    try:
+        return load_gains(path, default_params())
+    except ValueError as exc:
+        msg = str(exc)
+        if not msg.startswith(str(path)):
+            msg = f"{path}: {msg}"
+        raise ValueError(f"{scenario.source}: controller.gains: {msg}") from None
+
+
 def run(args: argparse.Namespace) -> int:
+    from gimbal_rt.cli import check_writable
     from gimbal_rt.sim.runner import run_scenario
     from gimbal_rt.sim.scenario import load_scenario
     from gimbal_rt.sim.summary import _json_default, format_summary
@@ -43,13 +98,23 @@ def run(args: argparse.Namespace) -> int:
     bus_given = args.interface is not None or args.channel is not None
     if args.bus == "none" and bus_given:
         raise ValueError("-i/-c: give either --bus none or a bus (-i/-c), not both")
-    if args.out is not None:
-        # The MCAP writer plugs into SimRunner(hook=...) once it exists.
-        raise ValueError("--out: MCAP logging is not yet available in this build")
+    if args.out is not None:  # every cycle to MCAP (gimbal_rt.log), same arguments
+        from functools import partial
+
+        from gimbal_rt.log.simlog import check_out, run_scenario_logged
+
+        run_scenario = partial(run_scenario_logged, out=check_out(args.out))  # noqa: F811
+    if args.summary is not None:
+        check_writable(args.summary, "--summary")
     scenario = load_scenario(args.scenario)
-    result = run_scenario(scenario, bus=args.bus != "none" or bus_given,
-                          interface=args.interface or "virtual", channel=args.channel,
-                          bitrate=args.bitrate, report=True, realtime=bool(args.realtime))
+    gains = _load_gains(scenario)
+    _check_memory(scenario)
+    if args.bus == "external" and args.interface is None:
+        raise ValueError("--bus external: give the bus the drives are on (-i IFACE -c CHAN)")
+    # one entry for every bus (gimbal_rt.sim.runner.sim_hardware); -i/-c alone: embedded there
+    result = run_scenario(scenario, bus=args.bus, interface=args.interface,
+                          channel=args.channel, bitrate=args.bitrate, report=True,
+                          realtime=bool(args.realtime), gains=gains)
     print(format_summary(result.summary))
     if args.summary is not None:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2,

@@ -1,44 +1,59 @@
-"""The simulation loop (``gimbal-rt sim``): controller and planner against the simulated gimbal.
+"""``gimbal-rt sim``'s wiring: a scenario onto the one control cycle (gimbal_rt.cycle).
 
-Owns :class:`SimRunner`: the reference (planner goals, setpoint steps, sines), the controller
-(gimbal_rt.control, with FTC) and the per-cycle record and metrics, around a hardware interface
-(gimbal_rt.sim.hardware): the busless model (``--bus none``: plant + sensor model with the
-scenario's faults) or the emulated drives behind the fieldbus master (``--bus embedded``). Each
-cycle is read -> update -> write, in lockstep with the fieldbus loop's timing (DESIGN.md): at
-SYNC k the sensors are latched from the plant state at t_k, the controller computes tau_k from
-them, and tau_k acts over [t_{k+1}, t_{k+2}] (one cycle of delay; over [t_k, t_{k+1}] the plant
-gets tau_{k-1}). Everything is tied to the cycle count k.
-Must not write files or log (the per-cycle record and the ``hook`` are for the logger).
+Owns :func:`spec_from_scenario` (a Scenario as a :class:`gimbal_rt.cycle.CycleSpec`),
+:func:`sim_hardware` (the hardware a simulation runs on, one entry for every bus: the busless
+model, ``bus="none"``; the emulated drives behind the fieldbus master on a bus of this
+process, ``"embedded"``; the master against drives already on a bus, ``"external"``; see
+gimbal_rt.sim.hardware), :func:`run_scenario` (one run on any of them, what ``gimbal-rt sim``
+and ``sim --out`` call) and :class:`SimRunner`: the clock (lockstep, or real time with
+``--realtime``), the sinks (summary metrics, the optional full record, a per-row hook, any
+extra sink such as the MCAP logger) and the summary around one :class:`gimbal_rt.cycle.Cycle`,
+which holds all the per-cycle logic (the timing, docs/design.md "One cycle": at SYNC k the
+sensors are latched from the plant state at t_k, the controller computes tau_k from them, and
+tau_k acts over [t_{k+1}, t_{k+2}]). Scenario goals enter the cycle's inbox at their cycle, as
+zenoh goals do in the service. Mode "drive-pid" runs on the hardware in position mode: the
+drives' own CSP cascades (drive_emulator.cascade, over the bus or busless) close the loop.
+Must not write files or log, and must not hold cycle logic.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-import numpy as np
-
-from gimbal_rt.control.controller import GimbalController
-from gimbal_rt.model import default_params, optical_axis
-from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig
-from gimbal_rt.sim.hardware import EmbeddedHardware, ModelHardware, embedded_hardware
-from gimbal_rt.sim.record import NCOL, CycleRecord
-from gimbal_rt.sim.scenario import DT, Scenario, ScenarioError
-from gimbal_rt.sim.summary import Metrics
+from gimbal_rt.cycle import (
+    CallbackSink,
+    Cycle,
+    CycleRecord,
+    CycleSpec,
+    LockstepClock,
+    RealtimeClock,
+    RecordSink,
+    ScheduledGoal,
+    SetpointStep,
+    SineRef,
+    Sink,
+)
+from gimbal_rt.fieldbus.hardware import FieldbusHardware
+from gimbal_rt.hardware import Hardware
+from gimbal_rt.model import GimbalParams, default_params
+from gimbal_rt.sim.hardware import ModelHardware, embedded_hardware, external_hardware
+from gimbal_rt.sim.scenario import DT, Scenario
+from gimbal_rt.sim.summary import Metrics, MetricsSink
 from gimbal_rt.synthesis.gains import Gains, default_gains, load_gains
 
-__all__ = ["SimRunner", "SimResult", "Hook", "SimHardware", "run_scenario"]
+__all__ = ["SimRunner", "SimResult", "Hook", "BUSES", "run_scenario", "sim_hardware",
+           "spec_from_scenario", "scenario_gains"]
 
 #: Called once per cycle with the row just recorded (values in record.COLUMNS order).
 Hook = Callable[[tuple[float, ...]], None]
 
-_CHUNK = 4096
-
-SimHardware = ModelHardware | EmbeddedHardware
+Bus = Literal["none", "embedded", "external"]
+#: What ``bus`` may say (``True`` / ``False``: the old form, "embedded" / "none").
+BUSES: tuple[str, ...] = ("none", "embedded", "external")
 
 
 @dataclass
@@ -57,255 +72,153 @@ def _load_dict(load: Any) -> dict[str, Any] | None:
             "cyclic_worst_pct": 100 * load.cyclic_worst}
 
 
-class _DrivePid:
-    """Mode "drive-pid": the drives' own CSP cascade (drive_emulator.cascade.PidCascade, with
-    its factory gains) closes each axis on the raw sensors; the master only sends targets."""
+def scenario_gains(scenario: Scenario, params: GimbalParams | None = None) -> Gains:
+    """The gains a scenario names (``[controller] gains``, ``Scenario.gains_file``), else the
+    shipped ones."""
+    params = params if params is not None else default_params()
+    gp = scenario.gains_file
+    return load_gains(gp, params) if gp is not None else default_gains(params)
 
-    def __init__(self, limits: tuple[float, float, float]) -> None:
-        from drive_emulator.cascade import PidCascade, factory_gains
 
-        self.tau = np.zeros(3)
-        self._limits = limits
-        self._axes = [PidCascade(factory_gains(i + 1), DT) for i in range(3)]
-        self.q_used = [0.0, 0.0, 0.0]
-        self.v_used = [0.0, 0.0, 0.0]
-        self.ftc = None
+def spec_from_scenario(scenario: Scenario, gains: Gains | None = None,
+                       params: GimbalParams | None = None) -> CycleSpec:
+    """The cycle a scenario describes: its controller, start pose and scripted reference
+    (setpoint steps, sines, goals at the cycle they are sent). ``gains``: None = the
+    scenario's (see :func:`scenario_gains`). A sim reports deadline misses but is not
+    stopped by them (``overrun_limit`` None)."""
+    sc = scenario
+    params = params if params is not None else default_params()
+    if gains is None:
+        gains = scenario_gains(sc, params)
+    return CycleSpec(
+        gains=gains, controller=sc.controller, mode=sc.mode, feedforward=sc.feedforward,
+        planner=dict(sc.planner) if sc.goals else None, q0=sc.q0, qd0=sc.qd0,
+        setpoints=tuple(SetpointStep(round(s.at / DT), s.q) for s in sc.setpoints),
+        sines=tuple(SineRef(s.axis, s.amplitude, 2.0 * math.pi / s.period, round(s.start / DT),
+                            round(s.end / DT), s.phase) for s in sc.sines),
+        goals=tuple(ScheduledGoal(round(g.at / DT), dict(g.fields)) for g in sc.goals),
+        dt=DT, overrun_limit=None, params=params, name=sc.name,
+        meta={"scenario": sc.source, "seed": sc.seed})
 
-    def step(self, q: list[float], qd: list[float], r: list[float]) -> np.ndarray:
-        tau, lim = self.tau, self._limits
-        qu, vu = self.q_used, self.v_used
-        for i, ax in enumerate(self._axes):
-            tau[i] = ax.step(r[i], q[i], qd[i], lim[i])
-            qu[i] = q[i]
-            vu[i] = qd[i]
-        return tau
+
+def _bus(bus: Bus | bool) -> str:
+    if bus is True:
+        return "embedded"
+    if bus is False:
+        return "none"
+    if bus not in BUSES:
+        raise ValueError(f"--bus: expected one of {', '.join(BUSES)}, got {bus!r}")
+    return bus
+
+
+def sim_hardware(scenario: Scenario, bus: Bus | bool = "embedded", interface: str | None = None,
+                 channel: str | None = None, bitrate: int | None = None,
+                 report: bool = False, realtime: bool = False,
+                 params: GimbalParams | None = None) -> Hardware:
+    """The hardware ``scenario`` runs on, up and enabled (the caller closes it):
+
+    - ``"none"``: the busless model (gimbal_rt.sim.hardware.ModelHardware);
+    - ``"embedded"``: the emulated drives in this process and the master on one python-can bus
+      (``interface`` default "virtual", a private channel);
+    - ``"external"``: the master against drives already on ``interface``/``channel`` (a
+      ``drive-emulator`` process or real drives), lockstep or ``realtime``.
+
+    Mode "drive-pid": the drives in CSP (position targets, their own cascade); else CST.
+    ``report``: print the master's start-up bus-load table.
+    """
+    b = _bus(bus)
+    params = params if params is not None else default_params()
+    position = scenario.mode == "drive-pid"
+    if b == "none":
+        if interface not in (None, "virtual") or channel is not None:
+            raise ValueError("-i/-c: give either --bus none or a bus (-i/-c), not both")
+        return ModelHardware(scenario, params, position_mode=position)
+    if b == "embedded":
+        return embedded_hardware(scenario, params, interface=interface or "virtual",
+                                 channel=channel, bitrate=bitrate, report=report,
+                                 position_mode=position)
+    if interface is None:
+        raise ValueError("--bus external: give the bus the drives are on (-i IFACE -c CHAN)")
+    return external_hardware(scenario, interface, channel, bitrate, realtime=realtime,
+                             report=report, position_mode=position)
 
 
 class SimRunner:
-    """One scenario, run as fast as the CPU allows (lockstep). See the module docstring."""
+    """One scenario on the cycle, lockstep (as fast as the CPU allows) or in real time."""
 
     def __init__(self, scenario: Scenario, gains: Gains | None = None, record: bool = True,
                  hook: Hook | None = None, realtime: bool = False,
-                 hardware: SimHardware | None = None) -> None:
+                 hardware: Hardware | None = None, sinks: Iterable[Sink] = ()) -> None:
         """``record``: keep every cycle's row (else only the running metrics, constant memory);
-        ``hook``: called with each row; ``realtime``: pace cycles to the wall clock (a cycle
-        that ends after its deadline counts as a deadline miss); ``hardware``: what the loop
-        reads and writes (default: the busless model; see gimbal_rt.sim.hardware)."""
+        ``hook``: called with each row; ``realtime``: pace cycles to the wall clock
+        (gimbal_rt.cycle.RealtimeClock; a cycle that ends after the next deadline counts as a
+        deadline miss); ``hardware``: what the cycle reads and writes (default: the busless
+        model; see :func:`sim_hardware`); ``sinks``: more sinks for the cycle's rows and
+        events (e.g. gimbal_rt.log's MCAP sink; their owner closes them)."""
         self.scenario = sc = scenario
         self.realtime = realtime
         self.params = default_params()
-        if gains is None:
-            if sc.gains_path is not None:
-                gp = Path(sc.gains_path)
-                if not gp.is_absolute():
-                    gp = Path(sc.source).parent / gp
-                gains = load_gains(gp, self.params)
-            else:
-                gains = default_gains(self.params)
-        self.gains = gains
+        self.gains = gains if gains is not None else scenario_gains(sc, self.params)
+        self.spec = spec_from_scenario(sc, self.gains, self.params)
         self.record = CycleRecord(sc.cycles) if record else None
         self.hook = hook
+        self.extra_sinks = list(sinks)
         if hardware is None:
-            hardware = ModelHardware(sc, self.params)
+            hardware = ModelHardware(sc, self.params, position_mode=sc.mode == "drive-pid")
         self.hardware = hardware
-        self.sensors = hardware.sensors
-        self.controller: GimbalController | _DrivePid
-        if sc.mode == "drive-pid":
-            self.controller = _DrivePid(sc.controller.ipd.torque_limit)
-        else:
-            self.controller = GimbalController(gains, sc.controller)
-            self.controller.reset(sc.q0, sc.qd0, hold=not sc.feedforward)
-            self.controller.set_torque_quantum(hardware.torque_quantum)
-        self.planner: Any = None
-        self.feedforward: Any = None
-        self.goal_results: list[dict[str, Any]] = []
-        self._goal_k: list[tuple[int, int]] = []  # (cycle the goal is sent, index)
-        if sc.goals:
-            pcfg = PlannerConfig.from_mapping({"dt": DT, **sc.planner}, "planner")
-            self.planner = Planner(pcfg, sc.q0)
-            self._goal_k = [(round(g.at / DT), i) for i, g in enumerate(sc.goals)]
-        if sc.feedforward:
-            self.feedforward = FeedForward(self.params)
-        self.metrics = Metrics(sc, self.params)
+        self.sensors = getattr(hardware, "sensors", None)
+        self.clock = RealtimeClock(DT) if realtime else LockstepClock()
+        self.cycle = Cycle(self.spec, hardware, self.clock)
+        self.controller = self.cycle.controller
+        self.metrics = Metrics(sc)
 
-    # ------------------------------------------------------------------ the loop
     def run(self) -> SimResult:
         sc = self.scenario
-        n_cycles = sc.cycles
-        hw, ctrl = self.hardware, self.controller
-        rec = self.record
-        hook = self.hook
-        data = rec.data if rec is not None else np.zeros((_CHUNK, NCOL))
-        chunked = rec is None
-        metrics = self.metrics
-        ftc = getattr(ctrl, "ftc", None)
-        ax = ftc.axes if ftc is not None else None
-        open_loop = sc.controller.ftc_open_loop
-        # Reference sources.
-        sp = [(round(s.at / DT), s.q) for s in sc.setpoints]
-        sp_i = 0
-        base = [float(sc.q0[0]), float(sc.q0[1]), float(sc.q0[2])]
-        sines = [(s.axis - 1, round(s.start / DT), round(s.end / DT), s.amplitude,
-                  2.0 * math.pi / s.period, s.phase) for s in sc.sines]
-        planner, ff = self.planner, self.feedforward
-        q_ref = np.array(base)
-        qd_ref = np.zeros(3)
-        qdd_ref = np.zeros(3)
-        tau_ff = np.zeros(3)
-        ref = [0.0, 0.0, 0.0]
-        goal_k = list(self._goal_k)
-        arrive_k: list[tuple[int, int]] = []
-        qm, qdm, qc, qdc = hw.q_meas, hw.qd_meas, hw.q_clean, hw.qd_clean
-        read, write, truth = hw.read, hw.write, hw.truth
-        row_j = 0
-        realtime = self.realtime
-        misses = 0
+        hw = self.hardware
+        metrics = MetricsSink(self.metrics, background=self.realtime, record=self.record)
+        sinks: list[Sink] = [metrics]
+        if self.record is not None:
+            sinks.append(RecordSink(self.record))
+        if self.hook is not None:
+            sinks.append(CallbackSink(self.hook))
+        sinks.extend(self.extra_sinks)
+        self.cycle.set_sinks(sinks)
         wall0 = time.perf_counter()
-        for k in range(n_cycles):
-            read(k)  # SYNC k: the sensors latch the state at t_k
-            s = truth()
-            # ---- reference
-            if planner is not None:
-                while goal_k and goal_k[0][0] <= k:
-                    self._submit(goal_k.pop(0)[1], k, arrive_k)
-                planner.sample(k, q_ref, qd_ref, qdd_ref)
-                r1, r2, r3 = q_ref.tolist()
-            else:
-                while sp_i < len(sp) and sp[sp_i][0] <= k:
-                    base[0], base[1], base[2] = sp[sp_i][1]
-                    sp_i += 1
-                r1, r2, r3 = base
-                if ff is not None:
-                    qd_ref[:] = 0.0
-                    qdd_ref[:] = 0.0
-            if sines:
-                for i, k0, k1, amp, w, ph in sines:
-                    if k0 <= k < k1:
-                        arg = w * (k - k0) * DT + ph
-                        val = amp * math.sin(arg)
-                        if i == 0:
-                            r1 += val
-                        elif i == 1:
-                            r2 += val
-                        else:
-                            r3 += val
-                        if ff is not None:
-                            qd_ref[i] += amp * w * math.cos(arg)
-                            qdd_ref[i] -= amp * w * w * math.sin(arg)
-            ref[0] = r1
-            ref[1] = r2
-            ref[2] = r3
-            # ---- controller
-            if ff is not None:
-                q_ref[0], q_ref[1], q_ref[2] = r1, r2, r3
-                ff.compute(q_ref, qd_ref, qdd_ref, tau_ff)
-                tau = ctrl.step(qm, qdm, ref, tau_ff, qc, qdc, qd_ref)  # type: ignore[call-arg]
-            elif open_loop:
-                tau = ctrl.step(qm, qdm, ref, None, qc, qdc)  # type: ignore[call-arg]
-            else:
-                tau = ctrl.step(qm, qdm, ref)
-            t1, t2, t3 = tau.tolist()
-            # ---- record
-            if ax is not None:
-                a1, a2, a3 = ax
-                e1q, e2q, e3q = a1.est_q, a2.est_q, a3.est_q
-                e1v, e2v, e3v = a1.est_qd, a2.est_qd, a3.est_qd
-                row = (k, k * DT, r1, r2, r3, qm[0], qm[1], qm[2], qdm[0], qdm[1], qdm[2],
-                       a1.q_hat, a2.q_hat, a3.q_hat, a1.qd_hat, a2.qd_hat, a3.qd_hat,
-                       t1, t2, t3, e1q.gamma, e2q.gamma, e3q.gamma,
-                       e1q.offset, e2q.offset, e3q.offset, e1v.gamma, e2v.gamma, e3v.gamma,
-                       e1v.offset, e2v.offset, e3v.offset, *s)
-            else:
-                qu, vu = ctrl.q_used, ctrl.v_used
-                row = (k, k * DT, r1, r2, r3, qm[0], qm[1], qm[2], qdm[0], qdm[1], qdm[2],
-                       qu[0], qu[1], qu[2], vu[0], vu[1], vu[2], t1, t2, t3,
-                       1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, *s)
-            if chunked:
-                data[row_j] = row
-                row_j += 1
-                if row_j == _CHUNK:
-                    metrics.update(data, row_j)
-                    row_j = 0
-            else:
-                data[k] = row
-            if hook is not None:
-                hook(row)
-            while arrive_k and arrive_k[0][0] <= k:
-                self._arrived(arrive_k.pop(0)[1], s)
-            # ---- tau_k acts from SYNC k+1 (over [t_k, t_{k+1}] the drives hold tau_{k-1})
-            write(tau)
-            if realtime:
-                late = time.perf_counter() - (wall0 + (k + 1) * DT)
-                if late > 0.0:
-                    misses += 1
-                else:
-                    time.sleep(-late)
-        wall = time.perf_counter() - wall0
-        if chunked:
-            if row_j:
-                metrics.update(data, row_j)
-        else:
-            assert rec is not None
-            rec.n = n_cycles
-            for j in range(0, n_cycles, _CHUNK):  # the same blocks as without a record
-                n = min(_CHUNK, n_cycles - j)
-                metrics.update(data[j:j + n], n)
+        try:
+            self.cycle.run(sc.cycles)
+        finally:
+            wall = time.perf_counter() - wall0
+            metrics.close()
+        ftc = self.cycle.ftc
         estimates = ftc.estimates() if ftc is not None else []
-        summary = metrics.summary(wall, self.goal_results, estimates, self.sensors)
-        summary["bus"] = "none" if isinstance(hw, ModelHardware) else "fieldbus"
-        if isinstance(hw, EmbeddedHardware):
+        summary = self.metrics.summary(wall, metrics.goals, estimates, self.sensors)
+        summary["bus"] = "fieldbus" if isinstance(hw, FieldbusHardware) else "none"
+        if isinstance(hw, FieldbusHardware):
             summary["fieldbus"] = {"missed_tpdo": hw.missed,
                                    "bus_load": _load_dict(hw.master.load)}
-        summary["deadline_misses"] = misses
-        summary["realtime"] = realtime
-        return SimResult(summary, rec, estimates)
-
-    # ------------------------------------------------------------------ goals
-    def _submit(self, i: int, k: int, arrive_k: list[tuple[int, int]]) -> None:
-        g = self.scenario.goals[i]
-        res: dict[str, Any] = {"index": i, "at": g.at, "target": list(g.fields["target"]),
-                               "accepted": False, "error": None, "error_deg_at_arrive": None}
-        try:
-            info = self.planner.submit(dict(g.fields), k)
-        except GoalError as exc:
-            res["error"] = str(exc)
-        else:
-            res["accepted"] = True
-            res["t_arrive"] = info.t_arrive
-            res["stretched"] = info.stretched
-            kk = int(info.k_arrive)
-            if kk < self.scenario.cycles:
-                arrive_k.append((kk, len(self.goal_results)))
-                arrive_k.sort()
-        self.goal_results.append(res)
-
-    def _arrived(self, j: int, state: tuple[float, ...]) -> None:
-        res = self.goal_results[j]
-        target = np.asarray(res["target"], dtype=float)
-        axis = optical_axis(np.asarray(state[:3]))
-        c = float(np.dot(axis, target) / (np.linalg.norm(axis) * np.linalg.norm(target)))
-        res["error_deg_at_arrive"] = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+        summary["deadline_misses"] = self.cycle.timing.misses
+        summary["realtime"] = self.realtime
+        if self.realtime:
+            summary["timing"] = self.cycle.timing.snapshot()
+        return SimResult(summary, self.record, estimates)
 
 
-def run_scenario(scenario: Scenario, bus: bool = True, interface: str = "virtual",
+def run_scenario(scenario: Scenario, bus: Bus | bool = "embedded", interface: str | None = None,
                  channel: str | None = None, bitrate: int | None = None, report: bool = False,
+                 hardware: Hardware | None = None, realtime: bool = False,
                  **kwargs: Any) -> SimResult:
-    """Run ``scenario`` once: over the fieldbus (emulated drives on ``interface``/``channel``,
-    default an in-process virtual bus) or, with ``bus=False``, on the busless model.
+    """Run ``scenario`` once, on ``hardware`` if given (the caller's: not closed here), else on
+    the hardware :func:`sim_hardware` opens for ``bus`` ("none", "embedded" (default),
+    "external"; True / False: "embedded" / "none"), which is closed however the run ends.
 
-    ``kwargs`` go to :class:`SimRunner`; the bus and the drives are shut down however the run
-    ends. ``report``: print the master's start-up bus-load table.
+    ``kwargs`` go to :class:`SimRunner` (``gains``, ``record``, ``hook``, ``sinks``);
+    ``report``: print the master's start-up bus-load table.
     """
-    hardware = None
-    if bus:
-        if scenario.mode == "drive-pid":
-            raise ScenarioError(f"{scenario.source}: controller.mode \"drive-pid\" runs the "
-                                "drives' CSP cascade in the busless model only; the master "
-                                "drives CST (torque) today: use --bus none")
-        hardware = embedded_hardware(scenario, default_params(), interface=interface,
-                                     channel=channel, bitrate=bitrate, report=report)
+    own = hardware is None
+    hw = hardware if hardware is not None else sim_hardware(
+        scenario, bus, interface, channel, bitrate, report=report, realtime=realtime)
     try:
-        return SimRunner(scenario, hardware=hardware, **kwargs).run()
+        return SimRunner(scenario, hardware=hw, realtime=realtime, **kwargs).run()
     finally:
-        if hardware is not None:
-            hardware.close()
+        if own:
+            hw.close()

@@ -1,4 +1,10 @@
-"""Scenario files (DESIGN.md "Scenario file"): parsing and validation, before anything runs.
+"""Scenario files (docs/design.md "Scenario file"): parsing and validation, before anything runs.
+
+The one reader of the scenario format: ``gimbal-rt sim`` and ``drive-emulator --scenario``
+(which takes from it what concerns the drives: seed, initial state, sensors, faults) both read
+scenarios here. Layering: drive_emulator may use protocol and gimbal_rt.model; its command line
+(drive_emulator/cli.py) may also import gimbal_rt.sim.scenario, the one reader of the scenario
+format. So this module imports nothing of drive_emulator but its sensor model's config types.
 
 Owns :class:`Scenario` and :func:`load_scenario` / :func:`scenario_from_dict`. Every key is
 checked: unknown keys, wrong types and impossible values raise :class:`ScenarioError`, whose
@@ -6,10 +12,11 @@ message names the file and the key (``fault[2].gain: ...``). Goals are validated
 planner's own :func:`gimbal_rt.planner.validate_goal` (imported only when a scenario has goals).
 Must not run anything.
 
-Beyond DESIGN.md's keys (all optional, defaults in brackets):
+Beyond the basic keys (all optional, defaults in brackets):
 - ``[controller]``: ``torque_limit`` (N m, one number or three [8.3]); ``feedforward`` (track a
   smooth reference: add the model torque of the reference, gimbal_rt.planner.FeedForward, and
-  let the reference into the P and D terms [false]; not with [[setpoint]] steps);
+  let the reference into the P and D terms [true with [[goal]]s, else false]; not with
+  [[setpoint]] steps);
   ``bumpless`` [true]; ``region_hysteresis`` (rad [0.001]); ``anti_windup`` [true]; ``gains``
   (gains file, relative to the scenario [the shipped gains]); ``delay_cycles`` [gains' value];
 - ``[ftc]``: ``open_loop`` (estimate from the faulty sensors while the controller gets the
@@ -93,6 +100,14 @@ class Scenario:
     @property
     def cycles(self) -> int:
         return round(self.duration / DT)
+
+    @property
+    def gains_file(self) -> Path | None:
+        """``[controller] gains`` resolved against the scenario's folder (None: shipped gains)."""
+        if self.gains_path is None:
+            return None
+        p = Path(self.gains_path)
+        return p if p.is_absolute() else Path(self.source).parent / p
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -273,7 +288,9 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "scenario") -> Sce
                     region_hysteresis=c.num(ct, "region_hysteresis", "controller", 1e-3, 0.0,
                                             0.099),
                     anti_windup=c.flag(ct, "anti_windup", "controller", True))
-    feedforward = c.flag(ct, "feedforward", "controller", False)
+    # Goal-driven motion tracks with the model feed-forward unless the scenario says not to.
+    feedforward = c.flag(ct, "feedforward", "controller",
+                         bool(data.get("goal")) and mode != "drive-pid")
     gains_path = c.string(ct, "gains", "controller", None)
     delay = ct.get("delay_cycles")
     if delay is not None:
@@ -342,11 +359,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "scenario") -> Sce
     planner_tbl = c.table(data.get("planner", {}), "planner")
     raw_goals = c.array(data, "goal")
     if raw_goals:
-        try:
-            from gimbal_rt.planner import PlannerConfig, validate_goal
-        except ImportError:
-            raise c.err("goal", "needs gimbal_rt.planner, which is not available in this "
-                        "build") from None
+        from gimbal_rt.planner import PlannerConfig, validate_goal
+
         try:
             pcfg = PlannerConfig.from_mapping({"dt": DT, **planner_tbl}, "planner")
         except ValueError as exc:

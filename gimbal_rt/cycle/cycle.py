@@ -1,0 +1,738 @@
+"""The control cycle: one code for ``sim``, ``run`` and ``replay``.
+
+Owns :class:`Cycle`: per cycle k, on the clock it is handed,
+
+1. ``clock.wait(k)`` (a stall re-anchors the clock and counts once, see gimbal_rt.cycle.clock);
+   ``hardware.read(k)`` (SYNC k: the sensors latch the state at t_k);
+2. the requests in the inbox (goals, commands; scenario goals enter it at their cycle), each
+   validated by the planner's own rules and answered through its Ticket, with an event; at
+   most ``inbox.per_cycle`` requests and ONE goal per cycle (the planner's submit is the
+   expensive part: the cycle's cost is bounded whatever arrives; gimbal_rt.cycle.inbox);
+   payloads of an attached source (the service's zenoh ``goal`` ring) are pulled first, a few
+   per cycle, and parsed on this thread (a malformed one: ``goal_refused``); what the inbox
+   coalesced or dropped is reported once per second at most (events ``goals_coalesced``,
+   ``goal_dropped``) and in ``status()["inbox"]``;
+3. the lifecycle (gimbal_rt.cycle.lifecycle): BOOTING asks ``hardware.enable()`` once if the
+   drives are not enabled yet (the walk progresses with the reads and writes of the following
+   cycles; a cause meanwhile -> FAULT) and closes the loop once ``hardware.enabled``, with the
+   hardware's torque quantum handed to the controller then; ``hardware.health()`` names a
+   cause -> quick stop, QUICK_STOPPED, then FAULT once the drives are disabled; ``fault_reset``
+   / ``enable`` -> ``hardware.enable()``, HOLDING at the current pose once
+   ``hardware.enabled`` (a cause instead: event ``enable_failed``); N deadline misses in a
+   row, or a stall of as many cycles, are a cause too;
+4. a stale measurement (``hardware.fresh[i]`` False: its TPDO1 did not come) bridged for this
+   cycle by the observer's prediction (FTC modes; else the last value advanced by its rate);
+   one ``bridged`` event when bridging starts on an axis and one when it ends (with the
+   number of cycles), counts in ``status()``;
+5. the reference (planner, or the spec's setpoint steps, plus sines), the optional model
+   feed-forward, the controller (with FTC) -> tau_k; ``hardware.write(tau_k)`` (it acts from
+   SYNC k+1 on: over [t_k, t_{k+1}] the drives hold tau_{k-1}). Mode "drive-pid" on a
+   hardware in ``position_mode`` (the drives in CSP, their own cascade closing the loop):
+   ``hardware.write_positions(q_ref_k)`` instead, and the row's tau is the torque the drives
+   report applying (``hardware.tau_actual``);
+6. the row (gimbal_rt.cycle.record layout) handed to every sink; goal arrivals.
+
+Everything is tied to the cycle count k (t = k dt): no clock of its own, no I/O, nothing
+allocated per cycle beyond the row tuple; events only when something happens. Must not import
+drive_emulator or know which hardware it drives (gimbal_rt.hardware.Hardware).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gimbal_rt.control.controller import GimbalController
+from gimbal_rt.cycle.clock import Clock, LockstepClock, TimingStats
+from gimbal_rt.cycle.events import Event
+from gimbal_rt.cycle.inbox import COMMANDS, GoalInbox, Ticket
+from gimbal_rt.cycle.lifecycle import STATE_CODES, State
+from gimbal_rt.cycle.sinks import Sink
+from gimbal_rt.cycle.spec import CycleSpec
+from gimbal_rt.hardware import Hardware
+from gimbal_rt.model import default_params, optical_axis
+from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig, validate_goal
+
+__all__ = ["Cycle", "Controller"]
+
+Vec = Sequence[float] | NDArray[np.float64]
+_NAN6 = (math.nan,) * 6
+_ZERO3 = (0.0, 0.0, 0.0)
+_HOLDING, _MOVING = State.HOLDING, State.MOVING
+_NEVER = 1 << 62  # a cycle that never comes
+
+
+def _request_copy(request: Any) -> Any:
+    """The raw request as the event logs it (a service log replays from it exactly)."""
+    if isinstance(request, Mapping):
+        return {str(k): (list(v) if isinstance(v, list | tuple) else v)
+                for k, v in request.items()}
+    if isinstance(request, list | tuple):
+        return list(request)
+    return request if isinstance(request, str | int | float | bool) or request is None \
+        else repr(request)
+
+
+class Controller(Protocol):
+    """What the cycle calls (GimbalController, or another controller handed in)."""
+
+    q_used: list[float]
+    v_used: list[float]
+
+    def step(self, q_meas: Vec, qd_meas: Vec, q_ref: Vec, tau_ff: Vec | None,
+             q_clean: Vec | None, qd_clean: Vec | None,
+             qd_ref: Vec | None) -> NDArray[np.float64]: ...
+
+    def reset(self, q0: Sequence[float], qd0: Sequence[float] = _ZERO3,
+              hold: bool = True) -> None: ...
+
+
+class _DriveCascade:
+    """Mode "drive-pid" in the cycle: nothing to compute, the drives' own cascades close the
+    loop on the position targets (``hardware.write_positions``); what they closed on is the
+    measurement."""
+
+    def __init__(self) -> None:
+        self.q_used = [0.0, 0.0, 0.0]
+        self.v_used = [0.0, 0.0, 0.0]
+        self.ftc = None
+
+    def step(self, q_meas: Vec, qd_meas: Vec, q_ref: Vec, tau_ff: Vec | None,
+             q_clean: Vec | None, qd_clean: Vec | None,
+             qd_ref: Vec | None) -> NDArray[np.float64]:
+        raise RuntimeError("drive-pid: the drives compute the torque")
+
+    def reset(self, q0: Sequence[float], qd0: Sequence[float] = _ZERO3,
+              hold: bool = True) -> None:
+        pass
+
+
+class Cycle:
+    """The cycle (see the module docstring).
+
+    ``spec``: the controller side; ``hardware``: read/write below; ``clock``: when cycles run
+    (default lockstep); ``sinks``: who gets rows and events; ``inbox``: where goals and
+    commands come in (default a fresh one, ``cycle.inbox``); ``controller``: a controller
+    other than the spec's GimbalController. Mode "drive-pid" needs a hardware in
+    ``position_mode`` (and only it may drive one).
+    """
+
+    def __init__(self, spec: CycleSpec, hardware: Hardware, clock: Clock | None = None,
+                 sinks: Iterable[Sink] = (), inbox: GoalInbox | None = None,
+                 controller: Controller | None = None) -> None:
+        self.spec = spec
+        self.hardware = hw = hardware
+        self.clock: Clock = clock if clock is not None else LockstepClock()
+        self.inbox = inbox if inbox is not None else GoalInbox()
+        self.timing = TimingStats()
+        self.dt = spec.dt
+        params = spec.params if spec.params is not None else default_params()
+        # Optional capability (gimbal_rt.hardware): position targets to the drives' cascades.
+        self._position = bool(getattr(hw, "position_mode", False))
+        if self._position != (spec.mode == "drive-pid") and (controller is None
+                                                             or self._position):
+            raise ValueError(
+                f"cycle mode {spec.mode!r} on a hardware "
+                f"{'in' if self._position else 'not in'} position mode: mode \"drive-pid\" "
+                "sends position targets to the drives' own cascades (hardware position_mode), "
+                "every other mode torques")
+        if self._position:
+            controller = _DriveCascade()
+            self._tau_actual: Sequence[float] = hw.tau_actual  # type: ignore[attr-defined]
+            self._write_positions = hw.write_positions  # type: ignore[attr-defined]
+        elif controller is None:
+            gc_ = GimbalController(spec.gains, spec.controller)
+            if spec.q0 is not None:
+                gc_.reset(spec.q0, spec.qd0 if spec.qd0 is not None else _ZERO3,
+                          hold=not spec.feedforward)
+            controller = gc_
+        self.controller: Controller = controller
+        self._tau = np.zeros(3)
+        self.ftc = getattr(controller, "ftc", None)
+        self.planner_cfg: PlannerConfig | None = None
+        self.planner: Planner | None = None
+        if spec.planner is not None:
+            self.planner_cfg = PlannerConfig.from_mapping({"dt": spec.dt, **spec.planner},
+                                                          "planner")
+            if spec.q0 is not None:
+                self.planner = Planner(self.planner_cfg, spec.q0)
+        self.feedforward = FeedForward(params) if spec.feedforward else None
+        q0 = spec.q0 if spec.q0 is not None else _ZERO3
+        # Reference buffers, filled in place every cycle.
+        self.q_ref = np.array([float(q0[0]), float(q0[1]), float(q0[2])])
+        self.qd_ref = np.zeros(3)
+        self.qdd_ref = np.zeros(3)
+        self.tau_ff = np.zeros(3)
+        self.ref = [float(q0[0]), float(q0[1]), float(q0[2])]
+        self._base = list(self.ref)
+        self._setpoints = [(s.k, s.q) for s in spec.setpoints]
+        self._sp_i = 0
+        self._sines = [(s.axis - 1, s.k_start, s.k_end, s.amplitude, s.omega, s.phase)
+                       for s in spec.sines]
+        self._sine_span = ((min(s.k_start for s in spec.sines),
+                            max(s.k_end for s in spec.sines)) if spec.sines else (0, 0))
+        self._goals = list(spec.goals)
+        self._goal_i = 0
+        self._next_goal_k = self._goals[0].k if self._goals else _NEVER
+        self._next_sp_k = self._setpoints[0][0] if self._setpoints else _NEVER
+        self._inq = self.inbox.queue
+        # Inbox counters reported at most once per second (one int compare per cycle).
+        self._report_every = max(1, round(1.0 / spec.dt))
+        self._next_report = self._report_every
+        self._reported = (0, 0, 0)  # superseded, dropped, refused_full
+        self._zero = np.zeros(3)
+        # Bridging of stale measurements.
+        self._qb = [0.0, 0.0, 0.0]
+        self._qdb = [0.0, 0.0, 0.0]
+        self._bridged_prev = [False, False, False]
+        self._bridge_run = [0, 0, 0]  # cycles bridged in a row, per axis
+        self.bridged = 0  # cycles x axes bridged since the start
+        self.bridged_axes = [0, 0, 0]
+        self._health = hw.health
+        self._fresh: Sequence[bool] = hw.fresh
+        # Optional, simulation only (gimbal_rt.hardware): the fault-free sensors.
+        self._q_clean = getattr(hw, "q_clean", None)
+        self._qd_clean = getattr(hw, "qd_clean", None)
+        self._open_loop = bool(getattr(spec.controller, "ftc_open_loop", False))
+        # State.
+        self.k = 0
+        self.state = State.BOOTING
+        self._code = STATE_CODES[self.state]
+        self.cause: str | None = None  # the active fault, if any
+        self._enable_wanted = False
+        self._enable_pending = False  # an enable() asked, its outcome not yet seen
+        self._boot_enable = False  # BOOTING asked enable() (once)
+        self._armed = False
+        self._move_end = -1
+        self._arrivals: list[tuple[int, str, tuple[float, float, float]]] = []
+        self._seq = 0
+        self.sinks: list[Sink] = []
+        self._on_cycle: tuple[Any, ...] = ()
+        self._on_event: tuple[Any, ...] = ()
+        self.set_sinks(sinks)
+
+    # ------------------------------------------------------------------ wiring
+    def set_sinks(self, sinks: Iterable[Sink]) -> None:
+        """Replace the sinks (between runs, not while running)."""
+        self.sinks = list(sinks)
+        self._on_cycle = tuple(s.on_cycle for s in self.sinks if getattr(s, "rows", True))
+        self._on_event = tuple(s.on_event for s in self.sinks)
+
+    def add_sink(self, sink: Sink) -> None:
+        self.set_sinks([*self.sinks, sink])
+
+    # ------------------------------------------------------------------ running
+    def run(self, n_cycles: int | None = None, stop: threading.Event | None = None) -> int:
+        """Run ``n_cycles`` cycles (None: until ``stop`` is set); the cycles run. The clock is
+        started before and stopped after, however the run ends; the sinks are not closed
+        (their owner closes them)."""
+        clock = self.clock
+        clock.start()
+        clock.reanchor(self.k)  # the set-up before (a bus, the drives) is no backlog
+        done = 0
+        step = self.step
+        try:
+            if stop is None:
+                if n_cycles is None:
+                    raise ValueError("Cycle.run: give n_cycles or a stop event")
+                for _ in range(n_cycles):
+                    step()
+                done = n_cycles
+            else:
+                is_set = stop.is_set
+                while (n_cycles is None or done < n_cycles) and not is_set():
+                    step()
+                    done += 1
+        finally:
+            clock.stop()
+        return done
+
+    def step(self) -> None:
+        """One cycle (see the module docstring)."""
+        k = self.k
+        hw = self.hardware
+        clock = self.clock
+        late = clock.wait(k)
+        timed = clock.timed
+        t_wake = clock.now_ns() if timed else 0
+        hw.read(k)  # SYNC k: the sensors latch the state at t_k
+        t_read = clock.now_ns() if timed else 0
+        s = hw.truth()
+        if s is None:
+            s = _NAN6
+        # ---- lifecycle
+        state = self.state
+        if state is _HOLDING or state is _MOVING:
+            cause = self._health()
+            if cause is not None:
+                self._quick_stop(k, cause)
+        else:
+            self._lifecycle(k)
+        # ---- requests (scenario goals enter the inbox at their cycle)
+        if k >= self._next_goal_k:
+            self._feed_goals(k)
+        if self._inq or self.inbox.source is not None:
+            self._drain(k)
+        if k >= self._next_report:
+            self._report_inbox(k)
+        qm, qdm = hw.q_meas, hw.qd_meas
+        ctrl = self.controller
+        ref = self.ref
+        state = self.state
+        if state is _HOLDING or state is _MOVING:
+            fr = self._fresh
+            if not (fr[0] and fr[1] and fr[2]):
+                qm, qdm = self._bridge(k, fr, qm, qdm)
+            elif self.bridged and (self._bridged_prev[0] or self._bridged_prev[1]
+                                   or self._bridged_prev[2]):
+                self._end_bridging(k)
+            # ---- reference
+            planner, ff = self.planner, self.feedforward
+            q_ref, qd_ref, qdd_ref = self.q_ref, self.qd_ref, self.qdd_ref
+            if planner is not None:
+                planner.sample(k, q_ref, qd_ref, qdd_ref)
+                r1, r2, r3 = q_ref.tolist()
+            else:
+                if k >= self._next_sp_k:
+                    self._next_setpoint(k)
+                r1, r2, r3 = self._base
+                if ff is not None:
+                    qd_ref[:] = 0.0
+                    qdd_ref[:] = 0.0
+            sines = self._sines
+            if sines:
+                dt = self.dt
+                for i, k0, k1, amp, w, ph in sines:
+                    if k0 <= k < k1:
+                        arg = w * (k - k0) * dt + ph
+                        val = amp * math.sin(arg)
+                        if i == 0:
+                            r1 += val
+                        elif i == 1:
+                            r2 += val
+                        else:
+                            r3 += val
+                        if ff is not None:
+                            qd_ref[i] += amp * w * math.cos(arg)
+                            qdd_ref[i] -= amp * w * w * math.sin(arg)
+            ref[0] = r1
+            ref[1] = r2
+            ref[2] = r3
+            # ---- controller: one call for every mode (drive-pid: the drives' cascades)
+            if self._position:
+                tau = self._tau
+                qu, vu = ctrl.q_used, ctrl.v_used
+                qu[0], qu[1], qu[2] = qm[0], qm[1], qm[2]
+                vu[0], vu[1], vu[2] = qdm[0], qdm[1], qdm[2]
+            elif ff is not None:
+                q_ref[0], q_ref[1], q_ref[2] = r1, r2, r3
+                ff.compute(q_ref, qd_ref, qdd_ref, self.tau_ff)
+                tau = ctrl.step(qm, qdm, ref, self.tau_ff, self._q_clean, self._qd_clean,
+                                qd_ref)
+            else:
+                tau = ctrl.step(qm, qdm, ref, None, self._q_clean, self._qd_clean, None)
+            span = self._sine_span
+            moving = k < self._move_end or span[0] <= k < span[1]
+            if moving is not (self.state is _MOVING):
+                self._set_state(k, _MOVING if moving else _HOLDING, None)
+        else:
+            tau = self._zero  # drives disabled or on their way there: nothing to command
+        # ---- tau_k acts from SYNC k+1 (over [t_k, t_{k+1}] the drives hold tau_{k-1})
+        if self._position:
+            self._write_positions(ref)  # held (the last position) while not enabled
+            ta = self._tau_actual
+            t1, t2, t3 = float(ta[0]), float(ta[1]), float(ta[2])
+            tau = self._tau
+            tau[0], tau[1], tau[2] = t1, t2, t3
+        else:
+            hw.write(tau)
+            t1, t2, t3 = tau.tolist()
+        if timed:
+            t_end = clock.now_ns()
+            bus_ns = t_read - t_wake
+            comp_ns = t_end - t_read
+            late_ns = round(late * 1e9)
+            missed = clock.has_deadlines and t_end > clock.deadline_ns(k + 1)
+            tm = self.timing
+            stalled = clock.stalled
+            if stalled:
+                self._stalled(k, stalled, late)
+            tm.record(late_ns, comp_ns, bus_ns, missed)
+            if missed and self.spec.overrun_limit is not None and self.state.running \
+                    and tm.in_a_row >= self.spec.overrun_limit:
+                self._emit(k, "timing", {"overruns": tm.in_a_row, "lateness_us": late * 1e6})
+                self._quick_stop(k, f"loop: {tm.in_a_row} deadline misses in a row")
+            lat_us, comp_us, bus_us = late_ns * 1e-3, comp_ns * 1e-3, bus_ns * 1e-3
+        else:
+            lat_us = comp_us = bus_us = 0.0
+        # ---- the row
+        r1, r2, r3 = ref
+        code = self._code
+        ftc = self.ftc
+        if ftc is not None:
+            a1, a2, a3 = ftc.axes
+            e1q, e2q, e3q = a1.est_q, a2.est_q, a3.est_q
+            e1v, e2v, e3v = a1.est_qd, a2.est_qd, a3.est_qd
+            row = (k, k * self.dt, r1, r2, r3, qm[0], qm[1], qm[2], qdm[0], qdm[1], qdm[2],
+                   a1.q_hat, a2.q_hat, a3.q_hat, a1.qd_hat, a2.qd_hat, a3.qd_hat,
+                   t1, t2, t3, e1q.gamma, e2q.gamma, e3q.gamma,
+                   e1q.offset, e2q.offset, e3q.offset, e1v.gamma, e2v.gamma, e3v.gamma,
+                   e1v.offset, e2v.offset, e3v.offset, *s, lat_us, comp_us, bus_us, code)
+        else:
+            qu, vu = ctrl.q_used, ctrl.v_used
+            row = (k, k * self.dt, r1, r2, r3, qm[0], qm[1], qm[2], qdm[0], qdm[1], qdm[2],
+                   qu[0], qu[1], qu[2], vu[0], vu[1], vu[2], t1, t2, t3,
+                   1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, *s,
+                   lat_us, comp_us, bus_us, code)
+        for on_cycle in self._on_cycle:
+            on_cycle(row)
+        arr = self._arrivals
+        while arr and arr[0][0] <= k:
+            self._arrived(k, s)
+        self.k = k + 1
+
+    def _feed_goals(self, k: int) -> None:
+        goals = self._goals
+        i = self._goal_i
+        while i < len(goals) and goals[i].k <= k:
+            self.inbox.put(goals[i].request, scenario=True)
+            i += 1
+        self._goal_i = i
+        self._next_goal_k = goals[i].k if i < len(goals) else _NEVER
+
+    def _next_setpoint(self, k: int) -> None:
+        sp, base = self._setpoints, self._base
+        i = self._sp_i
+        while i < len(sp) and sp[i][0] <= k:
+            base[0], base[1], base[2] = sp[i][1]
+            i += 1
+        self._sp_i = i
+        self._next_sp_k = sp[i][0] if i < len(sp) else _NEVER
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """Mode, state, drive states, active fault, goal queue, bridged counts (total, per
+        axis, axes bridging now), timing (any thread; tens of us: fine at 50 Hz)."""
+        hw = self.hardware
+        try:
+            drives = list(hw.drive_states())
+        except Exception as exc:  # a status query must answer even if the hardware cannot
+            drives = [f"unknown ({exc})"]
+        dt = self.dt
+        queue = [{"id": gid, "t_arrive": ka * dt} for ka, gid, _ in list(self._arrivals)]
+        return {"mode": self.spec.mode, "state": self.state.value, "k": self.k,
+                "t": self.k * dt, "drive_states": drives,
+                "faults": [self.cause] if self.cause is not None else [],
+                "goal_queue": queue, "bridged": self.bridged,
+                "bridged_axes": list(self.bridged_axes),
+                "bridging": [i + 1 for i in range(3) if self._bridge_run[i]],
+                "inbox": self.inbox.counts(),
+                "timing": self.timing.snapshot()}
+
+    # ------------------------------------------------------------------ events
+    def _emit(self, k: int, kind: str, data: Mapping[str, Any]) -> None:
+        ev = Event(k, k * self.dt, kind, data)
+        for on_event in self._on_event:
+            on_event(ev)
+
+    def _set_state(self, k: int, new: State, cause: str | None) -> None:
+        old = self.state
+        if new is old:
+            return
+        self.state = new
+        self._code = STATE_CODES[new]
+        self._emit(k, "state", {"from": old.value, "to": new.value, "cause": cause})
+
+    # ------------------------------------------------------------------ requests
+    def _drain(self, k: int) -> None:
+        """At most ``per_cycle`` requests, of which one goal (scenario goals aside): a goal
+        behind the first waits for the next cycle, and so does what is behind it (order kept).
+        An attached source (the zenoh ``goal`` ring) is pulled first: at most
+        ``inbox.source_per_cycle`` payloads, parsed here; a malformed one is refused with a
+        ``goal_refused`` event (field ``payload``)."""
+        inbox = self.inbox
+        if inbox.source is not None:
+            inbox.pull()
+        goals = True
+        for _ in range(inbox.per_cycle):
+            entry = inbox.take_entry(goals)
+            if entry is None:
+                return
+            request, ticket = entry[0], entry[1]
+            if inbox.is_malformed(entry):
+                self._emit(k, "goal_refused", {"id": None, "error": str(request),
+                                               "field": "payload", "request": None})
+            elif isinstance(request, Mapping) and "command" in request:
+                self._command(k, request, ticket)
+            else:
+                if goals and inbox.is_goal(entry):
+                    goals = False
+                self._goal(k, request, ticket)
+
+    def _report_inbox(self, k: int) -> None:
+        """What the inbox coalesced or dropped since the last report: one event each (if any)."""
+        self._next_report = k + self._report_every
+        inbox = self.inbox
+        sup, drop, full = inbox.superseded, inbox.dropped, inbox.refused_full
+        s0, d0, f0 = self._reported
+        if sup == s0 and drop == d0 and full == f0:
+            return
+        self._reported = (sup, drop, full)
+        if sup != s0:
+            self._emit(k, "goals_coalesced", {"n": sup - s0, "total": sup})
+        if drop != d0 or full != f0:
+            self._emit(k, "goal_dropped", {"n": drop - d0 + full - f0, "dropped": drop - d0,
+                                           "refused_full": full - f0, "total": drop + full})
+
+    def _refuse(self, k: int, ticket: Ticket | None, gid: str | None, error: str,
+                field: str | None, request: Any) -> None:
+        self._emit(k, "goal_refused", {"id": gid, "error": error, "field": field,
+                                       "request": _request_copy(request)})
+        if ticket is not None:
+            ticket.set({"ok": False, "id": gid, "error": error, "field": field})
+
+    def _goal(self, k: int, request: Any, ticket: Ticket | None) -> None:
+        self._seq += 1
+        raw_id = request.get("id") if isinstance(request, Mapping) else None
+        gid = raw_id if isinstance(raw_id, str) else None
+        cfg = self.planner_cfg
+        if not isinstance(request, Mapping):
+            self._refuse(k, ticket, None, f"goal: expected a JSON object, got "
+                         f"{type(request).__name__}", "goal", request)
+            return
+        if cfg is None:
+            self._refuse(k, ticket, gid, "goal: this cycle has no planner (its reference is "
+                         "scripted by setpoints / sines)", "goal", request)
+            return
+        try:
+            goal = validate_goal(request, cfg)
+        except GoalError as exc:
+            self._refuse(k, ticket, gid, str(exc), exc.field, request)
+            return
+        if not self.state.running or self.planner is None:
+            self._refuse(k, ticket, gid, f"state: {self.state.value}: goals are taken only "
+                         "while holding or moving (after a fault: fault_reset)", "state",
+                         request)
+            return
+        try:
+            info = self.planner.submit(goal, k)
+        except GoalError as exc:
+            self._refuse(k, ticket, gid, str(exc), exc.field, request)
+            return
+        gid = goal.id if goal.id is not None else f"#{self._seq}"
+        if not goal.queue:
+            self._replace_pending(k, gid)
+        self._arrivals.append((int(info.k_arrive), gid, goal.target))
+        self._arrivals.sort(key=lambda a: a[0])
+        self._move_end = self.planner.k_end
+        self._emit(k, "goal_accepted", {
+            "id": gid, "target": list(goal.target), "tilt": goal.tilt, "arrive": goal.arrive,
+            "t_arrive": info.t_arrive, "stretched": info.stretched, "queue": goal.queue,
+            "request": _request_copy(request)})
+        if ticket is not None:
+            ticket.set({"ok": True, "id": gid, "t_arrive": info.t_arrive,
+                        "stretched": info.stretched})
+
+    def _replace_pending(self, k: int, by: str) -> None:
+        for _, old, _ in self._arrivals:
+            self._emit(k, "goal_replaced", {"id": old, "by": by})
+        self._arrivals.clear()
+
+    def _arrived(self, k: int, state: tuple[float, ...]) -> None:
+        _, gid, target = self._arrivals.pop(0)
+        err: float | None = None
+        if not math.isnan(state[0]):
+            tgt = np.asarray(target, dtype=float)
+            axis = optical_axis(np.asarray(state[:3]))
+            c = float(np.dot(axis, tgt) / (np.linalg.norm(axis) * np.linalg.norm(tgt)))
+            err = math.degrees(math.acos(max(-1.0, min(1.0, c))))
+        self._emit(k, "goal_reached", {"id": gid, "error_deg": err})
+
+    def _command(self, k: int, request: Mapping[str, Any], ticket: Ticket | None) -> None:
+        cmd = request.get("command")
+        error: str | None = None
+        extra = sorted(set(request) - {"command"})
+        if extra:
+            error = f"{extra[0]}: unknown key in a command (only \"command\")"
+        elif cmd not in COMMANDS:
+            error = f"command: unknown command {cmd!r} (expected one of {', '.join(COMMANDS)})"
+        answer: dict[str, Any] = {"ok": error is None, "command": cmd}
+        if error is None:
+            if cmd == "stop":
+                if self.state.running:
+                    self._replace_pending(k, "stop")
+                    self._hold((self.ref[0], self.ref[1], self.ref[2]))
+                    self._set_state(k, State.HOLDING, "stop")
+            else:
+                if cmd == "fault_reset":
+                    self._emit(k, "fault_reset", {})
+                if not self.state.running:
+                    self._enable_wanted = True
+                    if self.state is not State.QUICK_STOPPED:
+                        self._hw_enable()  # from QUICK_STOPPED: once it is FAULT
+        else:
+            answer["error"] = error
+        answer["state"] = self.state.value
+        self._emit(k, "command", {"command": cmd, "ok": error is None, "error": error})
+        if ticket is not None:
+            ticket.set(answer)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _hw_enable(self) -> None:
+        self.hardware.enable()  # may block (re-configuring a drive that booted again) ...
+        self.clock.reanchor(self.k + 1)  # ... which is no backlog of cycles
+        self._enable_pending = True
+
+    def _stalled(self, k: int, skipped: int, late: float) -> None:
+        """The clock found a stall of ``skipped`` cycles (and re-anchored): counted once."""
+        tm = self.timing
+        tm.record_stall(skipped)
+        self._emit(k, "timing", {"overruns": tm.in_a_row, "lateness_us": late * 1e6,
+                                 "stall_ms": late * 1e3, "skipped": skipped})
+        lim = self.spec.overrun_limit
+        if lim is not None and self.state.running and skipped >= lim:
+            self._quick_stop(k, f"loop: stalled {late * 1e3:.1f} ms ({skipped} cycles missed)")
+
+    def _quick_stop(self, k: int, cause: str) -> None:
+        self.hardware.quick_stop()
+        if self.bridged:
+            self._end_bridging(k)
+        self.cause = cause
+        self._emit(k, "quick_stop", {"cause": cause})
+        self._replace_pending(k, "quick_stop")
+        self._set_state(k, State.QUICK_STOPPED, cause)
+
+    def _lifecycle(self, k: int) -> None:
+        """The states where the loop is not closed: what moves them on (after read)."""
+        hw = self.hardware
+        state = self.state
+        if state is State.BOOTING:
+            if hw.enabled:
+                self._arm(k)
+            elif not self._boot_enable:
+                # drives not yet enabled: walk them there, with this and the next cycles
+                self._boot_enable = True
+                self._hw_enable()
+            else:
+                cause = self._health()
+                if cause is not None:
+                    self._enable_failed(k, cause)
+                    self._set_state(k, State.FAULT, cause)
+        elif state is State.QUICK_STOPPED:
+            if not hw.enabled:
+                self._set_state(k, State.FAULT, self.cause)
+                if self._enable_wanted:
+                    self._hw_enable()
+        elif state is State.FAULT and self._enable_wanted:
+            cause = self._health()
+            if cause is None:
+                if hw.enabled:
+                    self._emit(k, "enabled", {})
+                    self._arm(k)
+            elif self._enable_pending or cause != self.cause:
+                self._enable_failed(k, cause)
+
+    def _enable_failed(self, k: int, cause: str) -> None:
+        """The enable asked did not take (or the cause changed meanwhile): said once."""
+        self._enable_pending = False
+        self.cause = cause
+        self._emit(k, "enable_failed", {"cause": cause})
+
+    def _arm(self, k: int) -> None:
+        """Close the loop: HOLDING at the spec's start pose the first time if it has one,
+        else at the current measurement (bumpless: integrators take the hold torque)."""
+        self._enable_wanted = False
+        self._enable_pending = False
+        self.cause = None
+        set_quantum = getattr(self.controller, "set_torque_quantum", None)
+        if set_quantum is not None:
+            # read now: a fieldbus knows its drives' torque resolution once they are up
+            qt = self.hardware.torque_quantum
+            set_quantum(qt if qt is not None and all(x > 0.0 for x in qt) else None)
+        if not self._armed and self.spec.q0 is not None:
+            self._armed = True
+            self._set_state(k, State.HOLDING, None)
+            return
+        self._armed = True
+        hw = self.hardware
+        pose = (float(hw.q_meas[0]), float(hw.q_meas[1]), float(hw.q_meas[2]))
+        cfg = self.planner_cfg
+        if cfg is not None:
+            pose = tuple(min(max(pose[i], cfg.joint_ranges[i][0]), cfg.joint_ranges[i][1])
+                         for i in range(3))  # type: ignore[assignment]
+        self.controller.reset(pose, _ZERO3, hold=self.feedforward is None)
+        self._hold(pose)
+        self.timing.in_a_row = 0
+        self._set_state(k, State.HOLDING, None)
+
+    def _hold(self, pose: tuple[float, float, float]) -> None:
+        """Replace the reference by a rest at ``pose`` (the scripted reference ends)."""
+        if self.planner_cfg is not None:
+            self.planner = Planner(self.planner_cfg, pose)
+        self._base[:] = pose
+        self._sp_i = len(self._setpoints)
+        self._next_sp_k = _NEVER
+        self._sines = []
+        self._sine_span = (0, 0)
+        self._move_end = -1
+        self.q_ref[:] = pose
+        self.qd_ref[:] = 0.0
+        self.qdd_ref[:] = 0.0
+        self.ref[:] = pose
+
+    # ------------------------------------------------------------------ stale measurements
+    def _bridge(self, k: int, fresh: Sequence[bool], qm: list[float],
+                qdm: list[float]) -> tuple[list[float], list[float]]:
+        """This cycle's measurements with the stale axes predicted (see the module
+        docstring); a ``bridged`` event where bridging starts on an axis, and where it ends."""
+        qb, qdb, prev = self._qb, self._qdb, self._bridged_prev
+        run = self._bridge_run
+        ftc = self.ftc
+        dt = self.dt
+        for i in range(3):
+            if fresh[i]:
+                qb[i] = qm[i]
+                qdb[i] = qdm[i]
+                prev[i] = False
+                if run[i]:
+                    self._bridge_end(k, i)
+                continue
+            ax = ftc.axes[i] if ftc is not None else None
+            if ax is not None and ax.k > 0:
+                # The measurement the observer expects at SYNC k (as its residual does).
+                full, eq, ev = ax.full, ax.est_q, ax.est_qd
+                qb[i] = eq.gamma * (full.q + full.v * dt) + eq.offset
+                qdb[i] = ev.gamma * full.v + ev.offset
+            else:
+                q_last = qb[i] if prev[i] else qm[i]
+                v_last = qdb[i] if prev[i] else qdm[i]
+                qb[i] = q_last + v_last * dt
+                qdb[i] = v_last
+            prev[i] = True
+            self.bridged += 1
+            self.bridged_axes[i] += 1
+            if not run[i]:
+                self._emit(k, "bridged", {"axis": i + 1, "phase": "start",
+                                          "count": self.bridged})
+            run[i] += 1
+        return qb, qdb
+
+    def _bridge_end(self, k: int, i: int) -> None:
+        """Bridging on axis ``i`` ended at cycle ``k`` (fresh again, or the loop opened): the
+        axis was stale over cycles [k - cycles, k)."""
+        n = self._bridge_run[i]
+        self._bridge_run[i] = 0
+        self._bridged_prev[i] = False
+        self._emit(k, "bridged", {"axis": i + 1, "phase": "end", "cycles": n,
+                                  "count": self.bridged})
+
+    def _end_bridging(self, k: int) -> None:
+        for i in range(3):
+            if self._bridge_run[i]:
+                self._bridge_end(k, i)
+            self._bridged_prev[i] = False

@@ -1,0 +1,389 @@
+"""``gimbal-rt run``: the service of one gimbal, wired from its configuration.
+
+Owns :class:`Service`: the order of start-up and shut-down and the threads. Start-up, every
+step checked before the next (a failure: one line naming the culprit, exit 2, everything
+opened so far closed again): gains and log folder; the zenoh session (its endpoint may be in
+use); the bus and the master's start-up (boot, scaling, PDOs, enable: gimbal_rt.fieldbus);
+the cycle (gimbal_rt.cycle) on :class:`~gimbal_rt.fieldbus.hardware.FieldbusHardware` with a
+real-time clock, in its own thread, holding the gimbal where it is (``q0`` None); the zenoh
+keys (gimbal_rt.service.zenoh_io); READY=1 to systemd once the drives are enabled.
+Then the main thread only waits: SIGTERM / SIGINT -> the cycle stops at its next cycle, the
+drives are disabled (``hardware.close()``: SWITCH ON DISABLED), the log is closed, zenoh is
+closed, exit 0.
+
+Prints (stdout, one line each; the journal under systemd): the master's bus-load table, a
+``ready`` line, every event (``t=...s kind key=value ...``), the timing on exit. Warnings
+(stderr): what real time could not be had (SCHED_FIFO, mlockall), once.
+Must not hold cycle logic (gimbal_rt.cycle's) or protocol logic (gimbal_rt.fieldbus's).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from gimbal_rt.control.controller import ControllerConfig
+from gimbal_rt.control.ipd import IpdConfig
+from gimbal_rt.cycle.clock import RealtimeClock
+from gimbal_rt.cycle.cycle import Cycle
+from gimbal_rt.cycle.inbox import GoalInbox
+from gimbal_rt.cycle.spec import CycleSpec
+from gimbal_rt.fieldbus.hardware import FieldbusHardware
+from gimbal_rt.ftc.pipeline import FtcConfig
+from gimbal_rt.service.config import ServiceConfig
+from gimbal_rt.service.zenoh_io import (
+    EventSink,
+    StateSink,
+    ZenohIO,
+    open_session,
+    zenoh_config,
+)
+
+__all__ = ["Service", "build_spec", "format_event"]
+
+_QUIET = ("bridged",)  # event kinds published but not printed
+STOP_JOIN = 1.0  # s the main thread waits for the cycle's thread at shut-down
+
+
+def build_spec(cfg: ServiceConfig, gains: Any) -> CycleSpec:
+    """The cycle's controller side from the service configuration (q0 None: hold where it is)."""
+    dt = cfg.fieldbus.period
+    ctrl = ControllerConfig(mode=cfg.controller.mode,
+                            ipd=IpdConfig(torque_limit=cfg.torque_limit, dt=dt),
+                            ftc=FtcConfig(dt=dt))
+    planner = {"dt": dt, "sample_rate_hz": 1.0 / dt, **cfg.planner_table}
+    return CycleSpec(gains=gains, controller=ctrl, mode=cfg.controller.mode,
+                     feedforward=cfg.controller.feedforward, planner=planner, q0=None,
+                     dt=dt, overrun_limit=cfg.health.overruns, name=f"gimbal-rt run {cfg.id}",
+                     meta={"service_id": cfg.id, "config": cfg.source,
+                           "bus": asdict(cfg.bus)})
+
+
+def format_event(msg: Mapping[str, Any]) -> str:
+    """One line per event: ``t=12.345s quick_stop cause='node 1: heartbeat lost'``."""
+    t = msg.get("t")
+    head = f"t={t:.3f}s" if isinstance(t, int | float) else "t=-"
+    rest = " ".join(f"{k}={v!r}" if isinstance(v, str) else f"{k}={v}"
+                    for k, v in msg.items() if k not in ("k", "t", "kind"))
+    return f"{head} {msg.get('kind')}" + (f" {rest}" if rest else "")
+
+
+class _WatchdogSink:
+    """Hands the cycle count to the systemd watchdog (gimbal_rt.notify.Watchdog.kick: O(1)).
+
+    ``hang``: the test hook (see :func:`_test_hang`): once set, the cycle's thread sleeps here
+    for ever, the process and its other threads live on: the hung loop systemd must catch."""
+
+    def __init__(self, kick: Callable[[int], None],
+                 hang: threading.Event | None = None) -> None:
+        self._kick = kick
+        self._k = 0
+        self._hang = hang
+
+    def on_cycle(self, row: tuple[float, ...]) -> None:
+        if self._hang is not None and self._hang.is_set():
+            while True:
+                time.sleep(3600.0)
+        self._k += 1
+        self._kick(self._k)
+
+    def on_event(self, event: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class Service:
+    """One gimbal's service (see the module docstring). ``run()`` returns the exit code."""
+
+    def __init__(self, config: ServiceConfig, out: Callable[[str], None] | None = None,
+                 err: Callable[[str], None] | None = None,
+                 foxglove: int | None = None) -> None:
+        """``foxglove``: serve live data on ws://127.0.0.1:PORT (gimbal_rt.log.live; 0: any
+        free port), None: no server."""
+        self.config = config
+        self.foxglove_port = foxglove
+        self.foxglove: Any = None  # the FoxgloveSink
+        self.foxglove_bound: int | None = None  # the port it serves on
+        self._out = out or (lambda s: print(s, flush=True))
+        self._err = err or (lambda s: print(s, file=sys.stderr, flush=True))
+        self._stop = threading.Event()
+        self._signal: str | None = None
+        self._warned: set[str] = set()
+        self._closers: list[tuple[str, Callable[[], None]]] = []  # newest last
+        self._cycle_error: BaseException | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _warn(self, msg: str) -> None:
+        if msg not in self._warned:  # once: the clock may start again after a restart
+            self._warned.add(msg)
+            self._err(f"gimbal-rt run: warning: {msg}")
+
+    def _echo(self, msg: Mapping[str, Any]) -> None:
+        # A stale TPDO1 bridged is routine on a loaded bus: counted in status, not printed.
+        if msg.get("kind") not in _QUIET:
+            self._out(format_event(msg))
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self._signal = signal.Signals(signum).name
+        self._stop.set()
+
+    def _closing(self, what: str, fn: Callable[[], None]) -> None:
+        self._closers.append((what, fn))
+
+    def _close_all(self) -> None:
+        while self._closers:
+            what, fn = self._closers.pop()
+            try:
+                fn()
+            except Exception as exc:  # shut-down goes on: the drives matter more than a log
+                self._warn(f"closing {what}: {exc}")
+
+    def _check_stop(self) -> None:
+        if self._stop.is_set():
+            raise _Stopped()
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            try:
+                return self._run()
+            except _Stopped:
+                self._out(f"stopped by {self._signal} during start-up")
+                return 0
+            finally:
+                self._close_all()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    def _run(self) -> int:
+        cfg = self.config
+        from gimbal_rt.fieldbus.master import Cia402Master, MasterConfig
+        from gimbal_rt.notify import Notifier, Watchdog
+        from gimbal_rt.synthesis.gains import default_gains, load_gains
+
+        # ---- what can be checked before anything is opened
+        gains = (load_gains(cfg.controller.gains) if cfg.controller.gains is not None
+                 else default_gains())
+        spec = build_spec(cfg, gains)
+        if cfg.log.enabled:
+            _check_folder(Path(cfg.log.directory))
+        notifier = Notifier()
+        self._closing("notify", notifier.close)
+
+        # ---- zenoh first: an endpoint in use fails in milliseconds, before the drives move
+        where = " ".join(cfg.zenoh.listen or cfg.zenoh.connect)
+        session = open_session(zenoh_config(cfg.zenoh),
+                               ("listen " if cfg.zenoh.listen else "connect ") + where)
+        self._closing("zenoh session", session.close)
+        self._check_stop()
+
+        # ---- the bus (opened, not yet started), the hardware, the cycle, the sinks
+        mcfg = MasterConfig(bus=cfg.bus, cycle=cfg.fieldbus.period,
+                            heartbeat_ms=cfg.fieldbus.heartbeat_ms,
+                            heartbeat_factor=cfg.health.heartbeat_factor,
+                            max_missed=cfg.health.missed_tpdo, timeout=cfg.fieldbus.timeout,
+                            sync_watchdog=cfg.fieldbus.sync_watchdog,
+                            tpdo_timeout=cfg.fieldbus.tpdo_timeout,
+                            rpdo_deadline_ms=cfg.fieldbus.rpdo_deadline_ms)
+        master = Cia402Master(mcfg, report=self._out)
+        self._closing("bus", master.close)
+        hardware = _ServiceHardware(master)
+        inbox = GoalInbox()
+        state_sink = StateSink(cfg.state_every)
+        event_sink = EventSink()
+        sinks: list[Any] = [state_sink, event_sink]
+
+        def close_sinks() -> None:
+            for sink in sinks:
+                sink.close()
+        self._closing("sinks", close_sinks)
+        log_sink: Any = None
+        if self.foxglove_port is not None:
+            # before the drives: a port in use is one line, nothing moved
+            from gimbal_rt.log.live import FoxgloveSink
+
+            try:
+                self.foxglove = FoxgloveSink(port=self.foxglove_port, dt=cfg.fieldbus.period,
+                                             name=f"gimbal-rt {cfg.id}",
+                                             time_base_ns=time.time_ns())
+            except Exception as exc:  # foxglove-sdk raises its own errors for a busy port
+                raise ValueError(f"--foxglove {self.foxglove_port}: cannot serve on "
+                                 f"127.0.0.1:{self.foxglove_port} ({exc})") from None
+            sinks.append(self.foxglove)
+            self.foxglove_bound = self.foxglove.port
+            self._out(f"foxglove: ws://127.0.0.1:{self.foxglove_bound} (live, decimated)")
+        if cfg.log.enabled:
+            from gimbal_rt.log.sink import RotatingMcapSink
+
+            log_sink = RotatingMcapSink(cfg.log.directory, prefix=f"gimbal-{cfg.id}",
+                                        rotate_bytes=int(cfg.log.rotate_mb * 1e6),
+                                        rotate_s=cfg.log.rotate_s, dt=cfg.fieldbus.period,
+                                        metadata=_log_metadata(spec, cfg, hardware))
+            sinks.append(log_sink)
+            hardware.frame_tap = log_sink.frame_tap
+        watchdog = Watchdog(notifier)
+        sinks.append(_WatchdogSink(watchdog.kick, _test_hang(self._warn)))
+        clock = RealtimeClock(cfg.fieldbus.period, priority=cfg.realtime.priority,
+                              cpu=cfg.realtime.cpu, lock_memory=cfg.realtime.lock_memory,
+                              warn=self._warn)
+        cycle = Cycle(spec, hardware, clock, sinks, inbox)
+
+        def context() -> dict[str, Any]:
+            # Not cycle.status(): its timing snapshot copies the histograms, too much at 50 Hz.
+            cause = cycle.cause
+            return {"drive_states": list(hardware.drive_states()),
+                    "faults": [cause] if cause is not None else []}
+
+        io = ZenohIO(session, cfg.id, inbox, cycle.status, state_sink, event_sink,
+                     cfg.state_hz, context=context,
+                     echo=self._echo, echo_line=self._out)
+        self._closers = [c for c in self._closers if c[0] != "zenoh session"]
+        self._closing("zenoh", io.close)  # io closes the session after its threads
+        self._check_stop()
+
+        # ---- the cycle's thread: real time first, then the drives up but not enabled, then
+        # the cycle, whose BOOTING walks them to OPERATION ENABLED in its own cycles (so the
+        # SYNCs never pause once the drives are powered: their watchdog, 0x2031).
+        cycle_stop = threading.Event()
+        started = threading.Event()
+
+        def cycle_main() -> None:
+            try:
+                clock.start()  # SCHED_FIFO, affinity, mlockall, gc frozen: the slow parts
+                master.start(enable=False)  # boot, check, configure (MasterError: one line)
+                started.set()
+                cycle.run(None, cycle_stop)
+            except BaseException as exc:  # reported by the main thread, which then stops
+                self._cycle_error = exc
+                self._stop.set()
+            finally:
+                clock.stop()
+
+        thread = threading.Thread(target=cycle_main, name="gimbal-cycle", daemon=True)
+
+        def stop_cycle() -> None:
+            cycle_stop.set()
+            thread.join(STOP_JOIN)
+        self._closing("drives", hardware.close)  # after the cycle's last write
+        thread.start()
+        self._closing("cycle", stop_cycle)
+
+        # ---- ready once the drives follow the torques
+        while not (started.is_set() and cycle.state.running):
+            if self._cycle_error is not None:
+                raise self._cycle_error
+            if cycle.state.value == "fault":  # the walk to OPERATION ENABLED failed
+                raise ValueError(cycle.cause or "enable: the drives did not enable")
+            self._check_stop()
+            time.sleep(0.005)
+        if log_sink is not None:  # the quantum the controller got (gimbal_rt.log replay)
+            log_sink.update_metadata(_log_start(hardware))
+        state = cycle.status().get("state")
+        q = ", ".join(f"{v:+.4f}" for v in hardware.q_meas)
+        self._out(f"ready: gimbal {cfg.id}, state {state}, q = [{q}] rad; zenoh {cfg.zenoh.mode}"
+                  f" on {where}: put gimbal/{cfg.id}/goal, query gimbal/{cfg.id}/command | "
+                  f"status, subscribe gimbal/{cfg.id}/state | events")
+        notifier.ready(f"gimbal {cfg.id}: {state}")
+        watchdog.start()
+        self._closing("watchdog", watchdog.stop)
+
+        # ---- run until told to stop
+        while not self._stop.wait(0.2):
+            pass
+        if self._cycle_error is not None:
+            notifier.stopping("cycle failed")
+            raise self._cycle_error
+        notifier.stopping(f"stopping ({self._signal})")
+        self._out(f"stopping ({self._signal}): drives to SWITCH ON DISABLED, closing zenoh")
+        stop_cycle()
+        timing = cycle.status().get("timing", {})
+        self._out("timing: " + " ".join(f"{k}={v}" for k, v in timing.items()))
+        return 0
+
+
+class _ServiceHardware(FieldbusHardware):
+    """FieldbusHardware that keeps the measurements held before SYNC 0 (for the log). The
+    torque quantum: the cycle hands it to the controller once the drives are enabled."""
+
+    #: The measurements held when cycle 0 began (from the drives' start-up TPDOs): an axis
+    #: whose TPDO1 is late at cycle 0 keeps these, so replay needs them (see _log_start).
+    start_meas: tuple[list[float], list[float]] | None = None
+
+    def read(self, k: int) -> None:
+        if self.start_meas is None:  # once, before SYNC 0
+            self.start_meas = (list(self.q_meas), list(self.qd_meas))
+        self.master.sync()
+
+
+def _test_hang(warn: Callable[[str], None]) -> threading.Event | None:
+    """Test hook, off unless ``GIMBAL_RT_TEST_HANG_SIGNAL`` names a signal (e.g. ``USR1``):
+    that signal then hangs the cycle's thread for good (tests/test_deploy_notify.py). Main
+    thread only (signal handlers)."""
+    name = os.environ.get("GIMBAL_RT_TEST_HANG_SIGNAL")
+    if not name:
+        return None
+    try:
+        sig = signal.Signals[name if name.startswith("SIG") else "SIG" + name]
+    except KeyError:
+        raise ValueError(f"GIMBAL_RT_TEST_HANG_SIGNAL: unknown signal {name!r}") from None
+    hang = threading.Event()
+    signal.signal(sig, lambda _s, _f: hang.set())
+    warn(f"test hook: {sig.name} hangs the cycle (GIMBAL_RT_TEST_HANG_SIGNAL)")
+    return hang
+
+
+class _Stopped(Exception):
+    """SIGTERM / SIGINT arrived during start-up."""
+
+
+def _check_folder(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"log.directory {path}: cannot create ({exc.strerror or exc})") from None
+    probe = path / ".gimbal-rt-write-test"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"log.directory {path}: cannot write ({exc.strerror or exc})") from None
+
+
+def _log_metadata(spec: CycleSpec, cfg: ServiceConfig, hardware: Any) -> dict[str, str]:
+    """What ``gimbal-rt replay`` rebuilds the run from (gimbal_rt.log.meta): the config file as
+    run, the gains, hashes, versions. The torque quantum is not known yet (the drives' 0x6076
+    is read at their start-up): :func:`_log_start` adds it once the cycle runs."""
+    from gimbal_rt.log.meta import service_metadata
+
+    path = Path(cfg.source)
+    try:  # no file (the built-in defaults): the empty TOML, which gives them again
+        text = path.read_text() if cfg.source != "(defaults)" or path.exists() else ""
+    except OSError as exc:
+        raise ValueError(f"{cfg.source}: cannot read the configuration for the log's "
+                         f"metadata ({exc.strerror or exc})") from None
+    return service_metadata(spec, text, cfg.source, hardware, asdict(cfg.bus))
+
+
+def _log_start(hardware: _ServiceHardware) -> dict[str, str]:
+    """The metadata update once the cycle runs (gimbal_rt.log.meta): the torque quantum the
+    controller was given, the measurements held before cycle 0."""
+    import json
+
+    q = hardware.torque_quantum
+    md = {"torque_quantum": json.dumps([float(x) for x in q] if q is not None else None)}
+    if hardware.start_meas is not None:
+        md["q_meas_start"] = json.dumps([float(x) for x in hardware.start_meas[0]])
+        md["qd_meas_start"] = json.dumps([float(x) for x in hardware.start_meas[1]])
+    return md

@@ -1,0 +1,559 @@
+"""The one control cycle (gimbal_rt.cycle): the lifted loop against an independent re-derivation
+of the old loop, truth only where simulated, goals and commands through the inbox (real
+threads), the lifecycle's reactions, bridging of stale measurements, clocks and timing stats.
+No wall-clock time is asserted."""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import math
+import threading
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gimbal_rt.control.controller import GimbalController
+from gimbal_rt.cycle import (
+    COLUMNS,
+    FIELDS,
+    NCOL,
+    Cycle,
+    CycleRecord,
+    EventList,
+    GoalInbox,
+    RealtimeClock,
+    RecordSink,
+    State,
+    Ticket,
+    TimingStats,
+    field_slice,
+    state_from_code,
+)
+from gimbal_rt.cycle.clock import HIST_BINS_US
+from gimbal_rt.model import default_params
+from gimbal_rt.planner import FeedForward, Planner, PlannerConfig
+from gimbal_rt.sim.hardware import ModelHardware
+from gimbal_rt.sim.runner import SimRunner, spec_from_scenario
+from gimbal_rt.sim.scenario import DT, scenario_from_dict
+from gimbal_rt.sim.summary import Metrics, MetricsSink
+from gimbal_rt.synthesis.gains import default_gains
+
+GAINS = default_gains(default_params())
+GOAL = {"target": [1.0, 1.0, 0.5], "tilt": 0.0, "arrive": 0.4}
+
+
+def _sc(**kw: Any) -> Any:
+    return scenario_from_dict({"duration": 0.6, "seed": 5, **kw})
+
+
+def _old_loop(sc: Any) -> np.ndarray:
+    """The pre-lift SimRunner.run loop, re-derived from its documented semantics (docs/design.md
+    "One cycle"): read(k); goals due at k to the planner; reference (planner or setpoints,
+    plus sines, with their derivatives when feeding forward); controller; row; write(tau)."""
+    params = default_params()
+    hw = ModelHardware(sc, params)
+    ctrl = GimbalController(GAINS, sc.controller)
+    ctrl.reset(sc.q0, sc.qd0, hold=not sc.feedforward)
+    ff = FeedForward(params) if sc.feedforward else None
+    planner = (Planner(PlannerConfig.from_mapping({"dt": DT, **sc.planner}), sc.q0)
+               if sc.goals else None)
+    rows = np.zeros((sc.cycles, 38))
+    base = list(sc.q0)
+    q_ref, qd_ref, qdd_ref, tau_ff = np.array(base), np.zeros(3), np.zeros(3), np.zeros(3)
+    for k in range(sc.cycles):
+        hw.read(k)
+        s = hw.truth()
+        assert s is not None
+        if planner is not None:
+            for g in sc.goals:
+                if round(g.at / DT) == k:
+                    planner.submit(dict(g.fields), k)
+            planner.sample(k, q_ref, qd_ref, qdd_ref)
+            r = q_ref.tolist()
+        else:
+            for sp in sc.setpoints:
+                if round(sp.at / DT) <= k:
+                    base = list(sp.q)
+            r = list(base)
+            qd_ref[:] = 0.0
+            qdd_ref[:] = 0.0
+        for sn in sc.sines:
+            k0, w = round(sn.start / DT), 2.0 * math.pi / sn.period
+            if k0 <= k < round(sn.end / DT):
+                arg = w * (k - k0) * DT + sn.phase
+                r[sn.axis - 1] += sn.amplitude * math.sin(arg)
+                qd_ref[sn.axis - 1] += sn.amplitude * w * math.cos(arg)
+                qdd_ref[sn.axis - 1] -= sn.amplitude * w * w * math.sin(arg)
+        if ff is not None:
+            q_ref[:] = r
+            ff.compute(q_ref, qd_ref, qdd_ref, tau_ff)
+            tau = ctrl.step(hw.q_meas, hw.qd_meas, r, tau_ff, None, None, qd_ref)
+        else:
+            tau = ctrl.step(hw.q_meas, hw.qd_meas, r)
+        if ctrl.ftc is not None:
+            ax = ctrl.ftc.axes
+            hat = [a.q_hat for a in ax] + [a.qd_hat for a in ax]
+            est = ([a.est_q.gamma for a in ax] + [a.est_q.offset for a in ax]
+                   + [a.est_qd.gamma for a in ax] + [a.est_qd.offset for a in ax])
+        else:
+            hat = list(ctrl.q_used) + list(ctrl.v_used)
+            est = [1.0] * 3 + [0.0] * 3 + [1.0] * 3 + [0.0] * 3
+        rows[k] = [k, k * DT, *r, *hw.q_meas, *hw.qd_meas, *hat, *tau, *est, *s]
+        hw.write(tau)
+    return rows
+
+
+@pytest.mark.parametrize("doc", [
+    {"controller": {"mode": "lpv-ftc"}, "goal": [{"at": 0.05, **GOAL}],
+     "fault": [{"axis": 2, "sensor": "velocity", "start": 0.3, "gain": 0.7}]},
+    {"controller": {"mode": "lpv"}, "setpoint": [{"at": 0.1, "q": [0.2, 0.1, -0.1]}],
+     "sine": [{"axis": 3, "amplitude": 0.1, "period": 0.5}]},
+    {"controller": {"mode": "lpv", "feedforward": True},
+     "sine": [{"axis": 2, "amplitude": 0.3, "period": 0.4, "start": 0.1}]},
+], ids=["goal-ftc-ff", "setpoint-sine", "sine-ff"])
+def test_cycle_reproduces_the_old_loop_to_the_bit(doc: dict[str, Any]) -> None:
+    sc = _sc(**doc)
+    rec = SimRunner(sc, gains=GAINS).run().record
+    assert rec is not None and rec.n == sc.cycles
+    want = _old_loop(sc)
+    assert np.array_equal(rec.data[:, :38], want)
+    assert rec.state[0] in (State.HOLDING.code, State.MOVING.code)
+    assert np.all(rec.compute_us == 0.0)  # lockstep does not time: records stay bit-exact
+
+
+def test_goal_scenarios_default_to_the_feedforward() -> None:
+    assert _sc(goal=[{"at": 0.0, **GOAL}]).feedforward
+    assert not _sc(goal=[{"at": 0.0, **GOAL}], controller={"feedforward": False}).feedforward
+    assert not _sc(sine=[{"axis": 1, "amplitude": 0.1, "period": 1.0}]).feedforward
+    assert not _sc(controller={"mode": "drive-pid"}, goal=[{"at": 0.0, **GOAL}]).feedforward
+
+
+# ---------------------------------------------------------------------------- hardware fakes
+class _Bench(ModelHardware):
+    """The busless model with what a real bus can do to it: no truth, a cause, stale axes."""
+
+    def __init__(self, sc: Any, truth: bool = True) -> None:
+        super().__init__(sc, default_params())
+        self.has_truth = truth
+        self.cause: str | None = None
+        self.stale: dict[int, set[int]] = {}  # cycle -> axes whose TPDO1 is "missing"
+        self.enable_calls = 0
+        self.quick_stops = 0
+
+    def read(self, k: int) -> None:
+        keep = list(self.q_meas), list(self.qd_meas)
+        super().read(k)
+        for i in range(3):
+            self.fresh[i] = i not in self.stale.get(k, ())
+            if not self.fresh[i]:
+                self.q_meas[i], self.qd_meas[i] = keep[0][i], keep[1][i]
+
+    def truth(self) -> tuple[float, ...] | None:
+        return super().truth() if self.has_truth else None
+
+    def health(self) -> str | None:
+        return self.cause
+
+    def quick_stop(self) -> None:
+        self.quick_stops += 1
+        super().quick_stop()
+
+    def enable(self) -> None:
+        self.enable_calls += 1
+        super().enable()
+
+
+def _cycle(sc: Any, hw: Any, **kw: Any) -> tuple[Cycle, EventList, RecordSink]:
+    ev, rec = EventList(), RecordSink(cycles=sc.cycles)
+    return Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[ev, rec], **kw), ev, rec
+
+
+def test_truth_is_nan_where_the_hardware_is_not_simulated() -> None:
+    sc = _sc(goal=[{"at": 0.0, **GOAL}])
+    c, ev, rec = _cycle(sc, _Bench(sc, truth=False))
+    c.run(sc.cycles)
+    r = rec.record
+    assert np.all(np.isnan(r.q)) and np.all(np.isnan(r.qd)) and np.all(np.isfinite(r.tau))
+    reached = [e for e in ev.events if e.kind == "goal_reached"]
+    assert len(reached) == 1 and reached[0].data["error_deg"] is None
+
+
+# ---------------------------------------------------------------------------- inbox, tickets
+def test_goals_and_commands_from_other_threads_are_answered_by_the_cycle() -> None:
+    sc = _sc(duration=2.0, goal=[{"at": 0.0, **GOAL}])
+    hw = _Bench(sc)
+    inbox = GoalInbox()
+    c, ev, _ = _cycle(sc, hw, inbox=inbox)
+    tickets: dict[str, Ticket] = {}
+    requests: dict[str, Any] = {
+        "ok": {**GOAL, "target": [1.0, 0.0, 0.2], "arrive": 0.8, "id": "a"},
+        "nan": {**GOAL, "target": [float("nan"), 1.0, 0.0]},
+        "late": {**GOAL, "arrive": 0.001, "queue": True},
+        "typo": {**GOAL, "tilr": 0.1},
+        "cmd": {"command": "reboot"},
+        "json": ["not", "an", "object"],
+    }
+    started = threading.Event()
+
+    def producer() -> None:
+        started.wait(5.0)
+        for name, req in requests.items():
+            tickets[name] = t = Ticket()
+            inbox.put(req, t)
+
+    th = threading.Thread(target=producer)
+    th.start()
+    for _ in range(50):
+        c.step()
+    started.set()
+    th.join(5.0)
+    answers: dict[str, Any] = {}
+    for _ in range(1000):  # the cycle answers within its next cycles
+        c.step()
+        if len(tickets) == len(requests) and all(t.done for t in tickets.values()):
+            answers = {n: t.wait(0.0) for n, t in tickets.items()}
+            break
+    assert answers["ok"]["ok"] and answers["ok"]["id"] == "a"
+    assert answers["ok"]["t_arrive"] == pytest.approx(c.k * DT, abs=0.9)
+    assert not answers["nan"]["ok"] and answers["nan"]["field"] == "target"
+    assert "finite" in answers["nan"]["error"]
+    assert not answers["late"]["ok"] and answers["late"]["field"] == "arrive"
+    assert not answers["typo"]["ok"] and "tilr" in answers["typo"]["error"]
+    assert not answers["cmd"]["ok"] and "reboot" in answers["cmd"]["error"]
+    assert not answers["json"]["ok"] and "JSON object" in answers["json"]["error"]
+    # The scenario's goal (sent at cycle 0) was replaced by "a", with the time, not reached.
+    first = next(e for e in ev.events if e.kind == "goal_accepted")
+    repl = [e for e in ev.events if e.kind == "goal_replaced"]
+    assert [(e.data["id"], e.data["by"]) for e in repl] == [(first.data["id"], "a")]
+    assert 0.05 <= repl[0].t < 0.4  # mid-motion, before its arrive time
+    assert first.data["id"] not in [e.data["id"] for e in ev.events if e.kind == "goal_reached"]
+    # the raw requests are in the events (a service log replays from them exactly)
+    assert first.data["request"] == {**GOAL}
+    typo = next(e for e in ev.events if e.kind == "goal_refused" and "tilr" in e.data["error"])
+    assert typo.data["request"] == requests["typo"]
+    assert next(e for e in ev.events if e.kind == "goal_refused"
+                and "JSON object" in e.data["error"]).data["request"] == ["not", "an", "object"]
+    assert Ticket().wait(0.0) is None  # unanswered: None, no exception
+
+
+def test_inbox_is_bounded_and_refuses_beyond_capacity_at_once() -> None:
+    inbox = GoalInbox(capacity=2, per_cycle=1)
+    ts = [Ticket() for _ in range(3)]
+    for t in ts:
+        inbox.put(dict(GOAL), t)
+    assert len(inbox) == 2 and not ts[0].done and not ts[1].done
+    full = ts[2].wait(0.0)
+    assert full is not None and not full["ok"] and "full" in full["error"]
+    sc = _sc(goal=[{"at": 0.0, **GOAL}])
+    c, ev, _ = _cycle(sc, _Bench(sc), inbox=inbox)
+    c.step()  # per_cycle = 1: the scenario goal, then the first of the two, not both
+    assert sum(1 for e in ev.events if e.kind.startswith("goal_")) == 1
+    c.step()
+    c.step()
+    assert ts[0].done and ts[1].done
+
+
+# ---------------------------------------------------------------------------- lifecycle
+def test_health_cause_quick_stops_then_fault_then_reset_holds_the_current_pose() -> None:
+    sc = _sc(duration=3.0, goal=[{"at": 0.0, **{**GOAL, "arrive": 2.0}}])
+    hw = _Bench(sc)
+    c, ev, rec = _cycle(sc, hw)
+    c.run(300)
+    assert c.state is State.MOVING
+    hw.cause = "node 2: heartbeat lost"
+    c.run(5)
+    assert hw.quick_stops == 1 and c.state is State.FAULT
+    states = [(e.data["from"], e.data["to"]) for e in ev.events if e.kind == "state"]
+    assert states[-2:] == [("moving", "quick-stopped"), ("quick-stopped", "fault")]
+    assert [e.data["cause"] for e in ev.events if e.kind == "quick_stop"] == [hw.cause]
+    assert [e.data["by"] for e in ev.events if e.kind == "goal_replaced"] == ["quick_stop"]
+    assert np.all(rec.record.tau[-4:] == 0.0)
+    assert c.status()["faults"] == [hw.cause] and c.status()["state"] == "fault"
+    t = Ticket()
+    c.inbox.put(dict(GOAL), t)
+    c.step()
+    refused = t.wait(0.0)
+    assert refused is not None and not refused["ok"] and refused["field"] == "state"
+    # The cause still there: fault_reset asks the drives but the cycle stays in FAULT.
+    c.inbox.put({"command": "fault_reset"})
+    c.run(3)
+    assert hw.enable_calls == 1 and c.state is State.FAULT
+    hw.cause = None
+    c.step()
+    assert c.state is State.HOLDING
+    pose = list(hw.q_meas)
+    assert rec.record.q_ref[-1].tolist() == pose  # holds where it is, not where it was going
+    assert "enabled" in ev.kinds() and "fault_reset" in ev.kinds()
+    # the enable that did not take (the cause still there) was said, once
+    failed = [e for e in ev.events if e.kind == "enable_failed"]
+    assert [e.data["cause"] for e in failed] == ["node 2: heartbeat lost"]
+    t2 = Ticket()
+    c.inbox.put({**GOAL, "arrive": 1.0}, t2)
+    c.step()
+    ok = t2.wait(0.0)
+    assert ok is not None and ok["ok"]
+    assert state_from_code(rec.record.state[-1]) is State.MOVING
+
+
+def test_stop_holds_where_it_is_and_overruns_in_a_row_are_a_cause() -> None:
+    sc = _sc(duration=2.0, goal=[{"at": 0.0, **{**GOAL, "arrive": 1.5}}])
+    c, ev, rec = _cycle(sc, _Bench(sc))
+    c.run(200)
+    c.inbox.put({"command": "stop"})
+    c.step()
+    held = rec.record.q_ref[-1].copy()
+    c.run(50)
+    assert c.state is State.HOLDING
+    assert np.all(rec.record.q_ref[-50:] == held)
+    assert [e.data["by"] for e in ev.events if e.kind == "goal_replaced"] == ["stop"]
+    assert c.timing.misses == 0  # lockstep: no deadlines
+
+
+def test_deadline_misses_in_a_row_stop_the_gimbal() -> None:
+    """A 10 us period, which no cycle in Python meets: every cycle misses; the third miss in
+    a row is a cause like a drive fault."""
+    sc = _sc(duration=1.0, goal=[{"at": 0.0, **GOAL}])
+    hw = _Bench(sc)
+    spec = dataclasses.replace(spec_from_scenario(sc, GAINS), overrun_limit=3)
+    ev = EventList()
+    # no stall re-anchoring here (a loaded machine stalls a 10 us clock): misses only
+    c = Cycle(spec, hw, RealtimeClock(1e-5, lock_memory=False, warn=lambda m: None,
+                                      stall_periods=10**9), [ev])
+    c.run(10)
+    assert c.state is State.FAULT and hw.quick_stops == 1
+    assert c.cause == "loop: 3 deadline misses in a row"
+    timing = [e for e in ev.events if e.kind == "timing"]
+    assert len(timing) == 1 and timing[0].k == 2 and timing[0].data["overruns"] == 3
+    assert c.timing.misses == 10
+
+
+class _Booting(_Bench):
+    """Drives not yet enabled at cycle 0: ``enable()`` walks them there in ``walk`` cycles
+    (or fails with ``fail`` after them); the torque quantum is known only once enabled."""
+
+    def __init__(self, sc: Any, walk: int = 4, fail: str | None = None) -> None:
+        super().__init__(sc)
+        self._enabled = False
+        self.walk, self.fail = walk, fail
+        self.left: int | None = None
+
+    @property
+    def torque_quantum(self) -> tuple[float, ...] | None:
+        return (8.3e-3,) * 3 if self._enabled else (0.0, 0.0, 0.0)
+
+    @torque_quantum.setter
+    def torque_quantum(self, value: Any) -> None:
+        pass
+
+    def enable(self) -> None:
+        self.enable_calls += 1
+        self.left = self.walk
+
+    def read(self, k: int) -> None:
+        super().read(k)
+        if self.left is not None:
+            self.left -= 1
+            if self.left <= 0:
+                self.left = None
+                if self.fail is None:
+                    self._enabled = True
+                else:
+                    self.cause = self.fail
+
+
+def test_booting_enables_the_drives_in_its_own_cycles_and_then_sets_the_quantum() -> None:
+    sc = _sc(goal=[{"at": 0.0, **GOAL}])
+    hw = _Booting(sc)
+    c, ev, rec = _cycle(sc, hw)
+    c.run(20)
+    assert hw.enable_calls == 1  # asked once, in cycle 0
+    states = [(e.k, e.data["from"], e.data["to"]) for e in ev.events if e.kind == "state"]
+    assert states[0] == (4, "booting", "holding")
+    assert np.all(rec.record.tau[:4] == 0.0) and np.any(rec.record.tau[4:] != 0.0)
+    ctrl = c.controller
+    assert isinstance(ctrl, GimbalController) and ctrl._quantum == (8.3e-3,) * 3
+    # a walk that fails: FAULT with the cause, said as enable_failed; enable retries
+    hw2 = _Booting(sc, fail="node 1, enable: not OPERATION ENABLED after 1 s")
+    c2, ev2, _ = _cycle(sc, hw2)
+    c2.run(10)
+    assert c2.state is State.FAULT and c2.cause == hw2.fail
+    assert [e.data["cause"] for e in ev2.events if e.kind == "enable_failed"] == [hw2.fail]
+    hw2.fail, hw2.cause = None, None
+    c2.inbox.put({"command": "enable"})
+    c2.run(10)
+    assert hw2.enable_calls == 2 and c2.state.running
+
+
+class _Stalling(_Bench):
+    """One read that blocks for ``stall_s`` (a loop stalled by something else)."""
+
+    def __init__(self, sc: Any, at: int, stall_s: float) -> None:
+        super().__init__(sc)
+        self.at, self.stall_s = at, stall_s
+        self.clock: RealtimeClock | None = None
+        self.t0_before = 0
+
+    def read(self, k: int) -> None:
+        if k == self.at:
+            assert self.clock is not None
+            self.t0_before = self.clock.t0_ns
+            threading.Event().wait(self.stall_s)
+        super().read(k)
+
+
+@pytest.mark.parametrize("limit", [None, 3])
+def test_a_stall_is_counted_once_and_the_deadlines_reanchored(limit: int | None) -> None:
+    """A 60 ms stall on a 2 ms clock: about 30 cycles never ran. Counted once (one timing
+    event, the skipped cycles as misses), the clock re-anchored: no backlog of cycles run
+    back to back. With an overrun limit the stall is a cause (the loop stalled)."""
+    sc = _sc(duration=2.0, goal=[{"at": 0.0, **GOAL}])
+    hw = _Stalling(sc, at=10, stall_s=0.06)
+    spec = dataclasses.replace(spec_from_scenario(sc, GAINS), overrun_limit=limit)
+    ev = EventList()
+    clock = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None)
+    hw.clock = clock
+    c = Cycle(spec, hw, clock, [ev])
+    c.run(40)
+    stalls = [e for e in ev.events if e.kind == "timing" and "skipped" in e.data]
+    assert len(stalls) == 1  # the wake-up after the stall (cycle 11: cycle 10's read stalled)
+    skipped = stalls[0].data["skipped"]
+    assert skipped >= 25 and stalls[0].data["stall_ms"] >= 50.0  # the sleep is >= 60 ms
+    assert c.timing.misses >= skipped
+    # re-anchored: the deadlines moved on by the skipped cycles (cycle 11 ran at once)
+    assert clock.t0_ns - hw.t0_before >= skipped * 2_000_000
+    if limit is None:
+        assert c.state.running
+    else:
+        assert c.state is State.FAULT and c.cause is not None and "stalled" in c.cause
+
+
+# ---------------------------------------------------------------------------- bridging
+@pytest.mark.parametrize("mode", ["lpv", "lpv-ftc"])
+def test_a_missing_tpdo1_is_bridged_and_counted(mode: str) -> None:
+    sc = _sc(duration=1.5, controller={"mode": mode},
+             sine=[{"axis": 2, "amplitude": 0.3, "period": 1.0}])
+    hw = _Bench(sc)
+    hw.stale = {1200: {1}, 1201: {1}}
+    c, ev, rec = _cycle(sc, hw)
+    c.run(sc.cycles)
+    r = rec.record
+    bridged = [e for e in ev.events if e.kind == "bridged"]
+    # one event where bridging starts, one where it ends with the count: not one per cycle
+    assert [(e.k, e.data["axis"], e.data["phase"]) for e in bridged] == [
+        (1200, 2, "start"), (1202, 2, "end")]
+    assert bridged[1].data["cycles"] == 2
+    assert c.bridged == 2 and c.status()["bridged_axes"] == [0, 2, 0]
+    truth = r.q[1199:1203, 1]
+    seen = r.q_meas[1199:1203, 1]
+    if mode == "lpv":  # last value advanced by its rate
+        assert seen[1] == seen[0] + r.qd_meas[1199, 1] * DT
+    # The bridge is a prediction: within 2x the sensor's own error of the truth, while the
+    # stale value (what the master keeps) lags by one cycle of motion.
+    sensor_err = float(np.max(np.abs(r.q_meas[1100:1199, 1] - r.q[1100:1199, 1])))
+    assert np.all(np.abs(seen[1:3] - truth[1:3]) <= 2.0 * sensor_err + 2e-4)
+
+
+# ---------------------------------------------------------------------------- clocks, timing
+def test_timing_stats_percentiles_and_fixed_memory() -> None:
+    ts = TimingStats()
+    rng = np.random.default_rng(3)
+    lat = rng.integers(0, 400_000, 5000)  # ns
+    for i, x in enumerate(lat.tolist()):
+        ts.record(x, 2 * x, 0, missed=i in (10, 11, 12, 40))
+    ts.record(50_000_000, 0, 0, False)  # 50 ms: the overflow bin, max kept exactly
+    snap = ts.snapshot()
+    assert len(ts.lateness.bins) == HIST_BINS_US + 1
+    assert snap["cycles"] == 5001 and snap["misses"] == 4 and snap["max_misses_in_a_row"] == 3
+    all_us = np.append(lat, 50_000_000) / 1000.0
+    for p in (50, 99):
+        assert abs(snap[f"lateness_p{p}_us"] - np.percentile(all_us, p)) <= 1.5
+    assert snap["lateness_max_us"] == 50_000.0
+    assert abs(snap["compute_p99_us"] - np.percentile(2 * all_us[:-1], 99)) <= 2.5
+
+
+def test_realtime_clock_deadlines_are_absolute_and_it_restores_what_it_took() -> None:
+    msgs: list[str] = []
+    clock = RealtimeClock(2e-3, priority=10, cpu=0, lock_memory=True, warn=msgs.append)
+    gc_before = gc.isenabled()
+    clock.start()
+    try:
+        assert not gc.isenabled()
+        assert len(msgs) == (1 if clock.missing else 0)
+        for item in clock.missing:  # the one warning names everything missing
+            assert item.split(" (")[0] in msgs[0]
+        lates = [clock.wait(k) for k in range(20)]
+        assert all(x >= 0.0 for x in lates)
+        assert clock.now_ns() >= clock.deadline_ns(19)
+        # No drift: deadline k is t0 + (k + 1) period exactly, whatever the waits took.
+        assert clock.deadline_ns(3_600_000) - clock.deadline_ns(0) == 3_600_000 * 2_000_000
+    finally:
+        clock.stop()
+    assert gc.isenabled() == gc_before
+
+
+def test_cycle_on_a_realtime_clock_in_its_thread_answers_status_and_stops() -> None:
+    sc = _sc(duration=100.0, goal=[{"at": 0.0, **GOAL}])
+    msgs: list[str] = []
+    c, ev, _ = _cycle(sc, _Bench(sc), clock=RealtimeClock(1e-3, lock_memory=False,
+                                                          warn=msgs.append))
+    stop = threading.Event()
+    th = threading.Thread(target=c.run, args=(None, stop))
+    th.start()
+    statuses = []
+    try:
+        while c.k < 200 and th.is_alive():
+            statuses.append(c.status())
+            threading.Event().wait(0.01)
+    finally:
+        stop.set()
+        th.join(10.0)
+    assert not th.is_alive()
+    s = c.status()
+    assert s["state"] in ("holding", "moving") and s["timing"]["cycles"] == c.k >= 200
+    assert s["timing"]["lateness_p99_us"] is not None and statuses
+    assert "goal_accepted" in ev.kinds()
+
+
+def test_sim_realtime_reports_misses_from_the_timing_stats() -> None:
+    sc = _sc(duration=0.2, sine=[{"axis": 1, "amplitude": 0.1, "period": 1.0}])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        s = SimRunner(sc, realtime=True, record=False).run().summary
+    assert len([w for w in caught if "real-time clock" in str(w.message)]) <= 1
+    assert s["realtime"] and s["timing"]["cycles"] == 200
+    assert s["deadline_misses"] == s["timing"]["misses"]
+
+
+# ---------------------------------------------------------------------------- sinks, record
+def test_metrics_sink_gives_the_same_summary_inline_background_or_from_the_record() -> None:
+    sc = _sc(duration=5.0, goal=[{"at": 0.0, **{**GOAL, "arrive": 3.0}}],
+             fault=[{"axis": 1, "sensor": "position", "start": 4.0, "gain": 0.8}])
+    rec = CycleRecord(sc.cycles)
+    sinks = [MetricsSink(Metrics(sc), background=b) for b in (False, True)]
+    sinks.append(MetricsSink(Metrics(sc), record=rec))
+    c = Cycle(spec_from_scenario(sc, GAINS), ModelHardware(sc, default_params()),
+              sinks=[*sinks, RecordSink(rec)])
+    c.run(sc.cycles)
+    out = []
+    for m in sinks:
+        m.close()
+        out.append(m.metrics.summary(1.0, m.goals, [], c.hardware.sensors))  # type: ignore[attr-defined]
+    assert out[0] == out[1] == out[2]
+    g = out[0]["goals"][0]
+    assert g["accepted"] and g["error_deg_at_arrive"] < 0.05
+
+
+def test_record_layout_by_name() -> None:
+    assert [n for n, _ in FIELDS][-4:] == ["lateness_us", "compute_us", "bus_wait_us", "state"]
+    assert NCOL == len(COLUMNS) == sum(n for _, n in FIELDS)
+    assert all(n.endswith("_us") for n, _ in FIELDS if n.endswith("_us") or n.startswith("wall"))
+    r = CycleRecord(0)
+    for k in range(3000):  # grows past its preallocation
+        r.append(tuple(float(k) for _ in range(NCOL)))
+    assert r.n == 3000 and r.field("state")[-1] == 2999.0
+    assert field_slice("q_ref") == slice(2, 5)
+    with pytest.raises(KeyError, match="fields"):
+        r.field("nope")

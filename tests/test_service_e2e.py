@@ -1,0 +1,340 @@
+"""End to end: ``drive-emulator`` and ``gimbal-rt run`` as two processes on udp_multicast in a
+private network namespace (``unshare -rn``: loopback only), driven by a plain zenoh client
+(the zenoh API itself, not the project's client code).
+
+The pytest process cannot reach the namespace's loopback, so this file is also the driver: run
+as a script inside the namespace (``python tests/test_service_e2e.py OUT.json``) it starts the
+two processes, talks to the service over zenoh, kills and restarts the emulator, stops the
+service with SIGTERM, and writes what it saw; the test then checks it:
+- a goal is accepted with its planned arrival, and the measured pose reaches the target
+  direction within 0.5 deg (the optical axis computed here from the thesis' DH table);
+- a NaN goal is refused with a reason naming the field;
+- the emulator killed -> a quick-stop event within 100 ms of cycle time after the drives fell
+  silent; ``status`` still answers, in state fault, naming the cause;
+- the emulator restarted -> after ``enable`` the service holds again and takes goals;
+- SIGTERM -> exit 0 within 2 s (the issue's bound), the drives' shut-down printed, the
+  MCAP log written.
+Inside ``unshare -rn`` SCHED_FIFO is refused: the service warns once and goes on.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib.util
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGET = (1.0, 1.0, 0.5)  # m, world frame (Table 4.1)
+ARRIVE = 1.5  # s
+
+
+# ------------------------------------------------------------------ independent kinematics
+def _dh(theta: float, alpha: float) -> list[list[float]]:
+    """Rotation block of the DH transform (thesis Eq 2.1), written out here."""
+    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
+    return [[ct, -st * ca, st * sa], [st, ct * ca, -ct * sa], [0.0, sa, ca]]
+
+
+def _mul(a: list[list[float]], b: list[list[float]]) -> list[list[float]]:
+    return [[sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+
+
+def optical_axis_world(q: list[float]) -> list[float]:
+    """z3 in the world frame: Table 2.1 (theta offsets pi/2, -pi/2, 0; alpha pi/2, -pi/2, 0)
+    chained (Eq 2.2), then the world base of Table 4.1 (theta pi/2, alpha pi)."""
+    r = _dh(math.pi / 2, math.pi)
+    for qi, off, alpha in zip(q, (math.pi / 2, -math.pi / 2, 0.0),
+                              (math.pi / 2, -math.pi / 2, 0.0), strict=True):
+        r = _mul(r, _dh(qi + off, alpha))
+    return [r[0][2], r[1][2], r[2][2]]
+
+
+def angle_deg(a: list[float], b: tuple[float, ...]) -> float:
+    dot = sum(x * y for x, y in zip(a, b, strict=True))
+    na = math.sqrt(sum(x * x for x in a))
+    nb = math.sqrt(sum(x * x for x in b))
+    return math.degrees(math.acos(max(-1.0, min(1.0, dot / (na * nb)))))
+
+
+# ------------------------------------------------------------------ the driver (in the netns)
+class Proc:
+    """A child process whose output lines are collected (and waited for) by a thread."""
+
+    def __init__(self, name: str, args: list[str], log: Path) -> None:
+        self.name = name
+        self.lines: list[tuple[float, str]] = []
+        self._log = log.open("a")
+        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True, cwd=ROOT, bufsize=1)
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        assert self.p.stdout is not None
+        for line in self.p.stdout:
+            self.lines.append((time.monotonic(), line.rstrip("\n")))
+            self._log.write(f"[{self.name}] {line}")
+            self._log.flush()
+
+    def wait_line(self, words: str, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(words in s for _, s in self.lines):
+                return True
+            if self.p.poll() is not None:
+                time.sleep(0.1)
+                return any(words in s for _, s in self.lines)
+            time.sleep(0.02)
+        return False
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait(10)
+        self._t.join(5)
+
+
+def _client(port: int) -> Any:
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(cfg)
+
+
+def _query(session: Any, key: str, payload: Any = None, timeout: float = 5.0) -> Any:
+    body = None if payload is None else (payload if isinstance(payload, str | bytes)
+                                         else json.dumps(payload))
+    for reply in session.get(key, payload=body, timeout=timeout):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+        return {"zenoh_error": reply.err.payload.to_bytes().decode(errors="replace")}
+    return None
+
+
+def _until(pred: Any, timeout: float, step: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
+
+
+def driver(out: Path) -> None:
+    work = out.parent
+    log = work / "processes.log"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = work / "svc.toml"
+    cfg.write_text(textwrap.dedent(f"""
+        id = "e2e"
+        [bus]
+        interface = "udp_multicast"
+        [zenoh]
+        listen = ["tcp/127.0.0.1:{port}"]
+        [log]
+        directory = "{work / 'logs'}"
+        [realtime]
+        priority = 80
+        # The drives' SYNC watchdog (1.5 periods) and the 3-in-a-row limits are for a real-time
+        # host. In a user namespace on a shared 2-core VM, without SCHED_FIFO, the loop and the
+        # emulator stall for milliseconds now and then (and a loaded VM may not hold 1 kHz at
+        # all), which would stop the gimbal at random: here only the emulator's death may stop
+        # it (50 TPDO1 missing in a row: 50 ms); overruns are counted, never a stop.
+        [health]
+        missed_tpdo = 50
+        overruns = 0
+        [fieldbus]
+        sync_watchdog = false
+    """))
+    py = sys.executable
+    emu_args = [py, "-m", "drive_emulator.cli", "-i", "udp_multicast"]
+    res: dict[str, Any] = {"steps": []}
+    procs: list[Proc] = []
+    session = None
+
+    def step(name: str, **kw: Any) -> None:
+        res["steps"].append(name)
+        res[name] = kw
+
+    try:
+        emu = Proc("emu", emu_args, log)
+        procs.append(emu)
+        # the emulator is up once it printed its start-up report
+        step("emulator_up", ok=emu.wait_line("nodes 1 2 3", 20))
+        svc = Proc("svc", [py, "-m", "gimbal_rt.cli", "run", "--config", str(cfg)], log)
+        procs.append(svc)
+        step("ready", ok=svc.wait_line("ready:", 30))
+        if not res["ready"]["ok"]:
+            return
+        session = _client(port)
+        states: list[dict[str, Any]] = []
+        events: list[dict[str, Any]] = []
+        subs = [session.declare_subscriber(
+                    "gimbal/e2e/state", lambda s: states.append(json.loads(s.payload.to_bytes()))),
+                session.declare_subscriber(
+                    "gimbal/e2e/events", lambda s: events.append(json.loads(s.payload.to_bytes())))]
+        step("state_flows", ok=_until(lambda: len(states) >= 3, 5))
+
+        # ---- a goal, and the pose it reaches
+        reply = _query(session, "gimbal/e2e/command",
+                       {"target": list(TARGET), "arrive": ARRIVE, "id": "first"})
+        t_arrive = reply.get("t_arrive") if isinstance(reply, dict) else None
+        ok = isinstance(t_arrive, int | float) and _until(
+            lambda: states[-1]["t"] >= t_arrive + 0.5, ARRIVE + 10)
+        last = states[-1] if states else {}
+        step("goal", reply=reply, state=last,
+             error_deg=angle_deg(optical_axis_world(last["q"]), TARGET)
+             if ok and None not in last.get("q", [None]) else None)
+
+        # ---- a NaN goal
+        step("nan_goal", reply=_query(session, "gimbal/e2e/command",
+                                      '{"target": [NaN, 1.0, 0.5], "arrive": 1.0}'))
+
+        # ---- the drives vanish
+        t_before = states[-1]["t"]
+        emu.p.send_signal(signal.SIGKILL)
+        emu.p.wait(10)
+        got = _until(lambda: any(e["kind"] == "quick_stop" for e in events), 10)
+        qs = next((e for e in events if e["kind"] == "quick_stop"), None)
+        # The drives fell silent at the start of the run of cycles, up to the quick stop, in
+        # which the named node's TPDO1 was missing (bridged; node = axis); earlier bridged
+        # runs are late frames of a loaded machine.
+        k_silent = None
+        m = re.match(r"node (\d+): ", qs["cause"]) if qs is not None else None
+        if qs is not None and m is not None:
+            # the cycle logs a bridged run by its "start" (first stale cycle) and "end"
+            axis = int(m.group(1))
+            starts = [e["k"] for e in events if e["kind"] == "bridged"
+                      and e.get("axis") == axis and e.get("phase") == "start"
+                      and e["k"] <= qs["k"]]
+            k_silent = max(starts) if starts else qs["k"]
+        _until(lambda: any(e["kind"] == "state" and e.get("to") == "fault" for e in events), 10)
+        step("killed", quick_stop=qs, got=got, t_last_state=t_before, k_silent=k_silent,
+             status=_query(session, "gimbal/e2e/status"))
+
+        # ---- the drives come back; enable; goals again
+        emu2 = Proc("emu2", emu_args, log)
+        procs.append(emu2)
+        emu2.wait_line("nodes 1 2 3", 20)
+        # An operator's enable: again if the first did not take (a re-configuration SDO of a
+        # loaded emulator can time out; the cause is then in status), at most three times.
+        attempts: list[Any] = []
+        held = False
+        for _ in range(3):
+            enable = _query(session, "gimbal/e2e/command", {"command": "enable"})
+            held = _until(lambda: (_query(session, "gimbal/e2e/status") or {}).get("state")
+                          == "holding", 5, 0.2)
+            attempts.append({"enable": enable, "held": held,
+                             "faults": (_query(session, "gimbal/e2e/status") or {}).get("faults")})
+            if held:
+                break
+        again = _query(session, "gimbal/e2e/command",
+                       {"target": [1.0, -1.0, 0.3], "arrive": 1.0, "id": "again"})
+        step("restarted", enable=enable, held=held, goal=again, attempts=attempts)
+
+        # ---- SIGTERM
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+        session = None
+        t0 = time.monotonic()
+        svc.p.send_signal(signal.SIGTERM)
+        try:
+            code: int | None = svc.p.wait(10)
+        except subprocess.TimeoutExpired:
+            code = None
+        step("sigterm", code=code, seconds=time.monotonic() - t0)
+        time.sleep(0.2)
+        res["service_output"] = [s for _, s in svc.lines]
+        res["logs"] = {p.name: p.stat().st_size for p in (work / "logs").glob("*.mcap")}
+        res["event_kinds"] = dict(collections.Counter(e["kind"] for e in events))
+    finally:
+        if session is not None:
+            session.close()
+        for p in procs:
+            p.stop()
+        out.write_text(json.dumps(res, indent=1, default=str))
+
+
+# ------------------------------------------------------------------ the test
+def _unshare_works() -> bool:
+    if shutil.which("unshare") is None:
+        return False
+    try:
+        return subprocess.run(["unshare", "-rn", "true"], timeout=10).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
+@pytest.mark.skipif(importlib.util.find_spec("msgpack") is None,
+                    reason="python-can's udp_multicast needs msgpack (python-can[multicast])")
+def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
+    out = tmp_path / "result.json"
+    script = (f"set -e; ip link set lo up; ip link set lo multicast on; "
+              f"ip route add 224.0.0.0/4 dev lo; {sys.executable} {__file__} {out}")
+    r = subprocess.run(["unshare", "-rn", "sh", "-c", script], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    logs = (tmp_path / "processes.log").read_text() if (tmp_path / "processes.log").exists() \
+        else ""
+    assert r.returncode == 0 and out.exists(), r.stderr + logs
+    res = json.loads(out.read_text())
+    why = json.dumps(res, indent=1)[:6000] + "\n" + logs[-4000:]
+    assert res["emulator_up"]["ok"] and res["ready"]["ok"], why
+    assert res["state_flows"]["ok"], why
+    # a goal: accepted with its planned arrival, reached within 0.5 deg (measured pose)
+    g = res["goal"]
+    assert g["reply"]["ok"] is True and g["reply"]["id"] == "first", why
+    assert g["reply"]["t_arrive"] > 0, why
+    assert g["error_deg"] is not None and g["error_deg"] < 0.5, why
+    assert g["state"]["state"] == "holding", why
+    assert g["state"]["drive_states"] == ["OPERATION ENABLED"] * 3, why
+    # NaN: refused naming the field
+    nan = res["nan_goal"]["reply"]
+    assert nan["ok"] is False and nan["error"].startswith("target"), why
+    # drives gone: quick stop within 100 ms of cycle time after they fell silent
+    k = res["killed"]
+    assert k["got"] and k["quick_stop"] is not None, why
+    assert re.fullmatch(r"node [123]: 50 TPDO1 missing in a row", k["quick_stop"]["cause"]), why
+    # cycles are 1 ms: 50 (the configured limit) measured, the issue's 100 ms the bound
+    assert 0 < k["quick_stop"]["k"] - k["k_silent"] <= 100, why
+    st = k["status"]
+    assert st is not None and st["ok"] is True and st["state"] == "fault", why
+    assert st["faults"] and "node" in st["faults"][0], why
+    # back again after enable
+    rs = res["restarted"]
+    assert rs["enable"]["ok"] is True and rs["held"], why
+    assert rs["goal"]["ok"] is True and rs["goal"]["id"] == "again", why
+    # SIGTERM: exit 0 within the issue's 2 s
+    assert res["sigterm"]["code"] == 0 and res["sigterm"]["seconds"] < 2.0, why
+    outp = res["service_output"]
+    warnings = [s for s in outp if "warning:" in s and "SCHED_FIFO" in s]
+    assert len(warnings) == 1, why  # refused inside unshare -rn: said once, and it went on
+    assert any(s.startswith("stopping (SIGTERM)") for s in outp), why
+    # the MCAP log of the run, closed by the shut-down (its content is gimbal_rt.log's tests')
+    (name, size), = res["logs"].items()
+    assert name.startswith("gimbal-e2e-") and size > 100_000, why
+
+
+if __name__ == "__main__":
+    driver(Path(sys.argv[1]))
