@@ -1,0 +1,77 @@
+"""``gimbal-rt sim SCENARIO --out run.mcap``: a simulation with the MCAP sink on its cycle.
+
+Owns :func:`run_scenario_logged`: gimbal_rt.sim's own wiring (``sim_hardware`` for every bus,
+:class:`gimbal_rt.sim.runner.SimRunner`) with a :class:`McapSink` added to the cycle's sinks
+and to the hardware's ``frame_tap``, and the metadata to re-run the scenario (its TOML text,
+the gains as run, ``position_mode``). It imports gimbal_rt.sim (hence the emulated drives) only
+when called: it wires a simulation, as the ``sim`` command does. Must not hold cycle logic.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from gimbal_rt.log.meta import sim_metadata
+from gimbal_rt.log.sink import McapSink
+
+__all__ = ["run_scenario_logged"]
+
+
+def check_out(out: str | Path) -> Path:
+    """The ``--out`` file, checked before anything runs."""
+    p = Path(out)
+    if p.suffix != ".mcap":
+        raise ValueError(f"--out {out}: expected a file ending in .mcap")
+    if not p.parent.is_dir():
+        raise ValueError(f"--out {out}: no such directory {p.parent}")
+    return p
+
+
+def run_scenario_logged(scenario: Any, bus: Any = "embedded", interface: str | None = None,
+                        channel: str | None = None, bitrate: int | None = None,
+                        report: bool = False, hardware: Any = None, realtime: bool = False,
+                        gains: Any = None, *, out: str | Path, record: bool = True,
+                        mode: str = "process", **kwargs: Any) -> Any:
+    """gimbal_rt.sim.runner.run_scenario with every cycle logged to ``out`` (the same
+    arguments: every bus, "none" / "embedded" / "external", and mode "drive-pid", whose drives
+    take position targets); the SimResult's summary gains ``log`` (files, dropped)."""
+    from gimbal_rt.model import default_params
+    from gimbal_rt.sim.runner import SimRunner, _bus, scenario_gains, sim_hardware
+
+    out = check_out(out)
+    try:
+        text = Path(scenario.source).read_text()
+    except OSError as exc:
+        raise ValueError(f"{scenario.source}: cannot read the scenario for the log's "
+                         f"metadata ({exc.strerror or exc})") from None
+    params = default_params()
+    if gains is None:
+        gains = scenario_gains(scenario, params)
+    b = _bus(bus)
+    own = hardware is None
+    hw = hardware if hardware is not None else sim_hardware(
+        scenario, bus, interface, channel, bitrate, report=report, realtime=realtime,
+        params=params)
+    try:
+        where = (b if b != "external" and interface in (None, "virtual")
+                 else f"{b} {interface}:{channel or ''}")
+        md = sim_metadata(scenario, text, gains, params, hw, where, realtime)
+        md["position_mode"] = json.dumps(bool(getattr(hw, "position_mode", False)))
+        sink = McapSink(out, metadata=md, lossless=not realtime, mode=mode)
+        try:
+            if hasattr(hw, "frame_tap"):
+                hw.frame_tap = sink.frame_tap
+            result = SimRunner(scenario, gains=gains, record=record, realtime=realtime,
+                               hardware=hw, sinks=[sink], **kwargs).run()
+        finally:
+            if hasattr(hw, "frame_tap"):
+                hw.frame_tap = None
+            sink.close()
+    finally:
+        if own:
+            hw.close()
+    result.summary["log"] = {"files": sink.files,
+                             "dropped": sink.stats["dropped"] if sink.stats else None}
+    return result

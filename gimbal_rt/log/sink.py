@@ -1,0 +1,244 @@
+"""The MCAP sink of the cycle: hand each row, event and bus frame over; a writer elsewhere logs.
+
+Owns :class:`McapSink` (the cycle's ``Sink``: ``on_cycle``, ``on_event``, ``close``, plus
+``frame_tap`` for the hardware's ``/can/frames``) and :class:`RotatingMcapSink` (the service's:
+one series of files in a directory, rotated by size or time).
+
+On the cycle's thread each call only copies into a bounded queue: a row into a ring of float64
+rows, a frame into a ring of frame rows (gimbal_rt.log.ring), an event into a queue (events are
+rare). Encoding, compression and writing happen in the writer (gimbal_rt.log.writer.serve),
+by default in a separate **process** fed through shared memory. Why a process: a writer thread
+encoding JSON in Python holds the GIL, and a cycle thread waking from its sleep then waits for
+the GIL up to the interpreter's switch interval (5 ms); measured on this machine (1 kHz loop,
+sleep-then-spin wake-up, 20 s per setting, interleaved): see docs/design.md "MCAP log". The
+thread mode (``mode="thread"``) stays for tests and measurements.
+
+A full ring drops the record and counts it (``dropped``; the writer logs a ``log_dropped``
+event); ``lossless=True`` (lockstep simulation, where there is no deadline to keep) waits for
+room instead. Must not encode or do I/O on the caller's thread beyond this hand-over.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from gimbal_rt.log import channels as ch
+from gimbal_rt.log.ring import RowRing
+from gimbal_rt.log.writer import FRAME_WIDTH, METADATA_ITEM, LogConfig, serve
+
+__all__ = ["McapSink", "RotatingMcapSink"]
+
+_START_TIMEOUT_S = 60.0
+_CLOSE_TIMEOUT_S = 60.0
+
+
+class McapSink:
+    """Log every cycle to ``path`` (or per ``cfg``). See the module docstring.
+
+    ``capacity``: rows the queue holds (rounded up to a power of two; 16384 = 16 s at 1 kHz);
+    frames get 8 per row. ``mode``: "process" (default) or "thread".
+    """
+
+    def __init__(self, path: str | Path | None = None, *, cfg: LogConfig | None = None,
+                 metadata: Mapping[str, str] | None = None, mode: str = "process",
+                 capacity: int = 16384, lossless: bool = False, **cfg_kw: Any) -> None:
+        if cfg is None:
+            if path is None:
+                raise ValueError("McapSink: give a path or a LogConfig")
+            cfg = LogConfig(path=str(path), metadata=dict(metadata or {}), **cfg_kw)
+        elif metadata is not None:
+            cfg = replace(cfg, metadata={**cfg.metadata, **metadata})
+        if mode not in ("process", "thread"):
+            raise ValueError(f"McapSink mode: expected process or thread, got {mode!r}")
+        parent = Path(cfg.path).parent
+        parent.mkdir(parents=True, exist_ok=True)
+        if not os.access(parent, os.W_OK):
+            raise ValueError(f"{parent}: log directory not writable")
+        self.cfg = cfg
+        self.mode = mode
+        self.lossless = lossless
+        width = sum(n for _, n in cfg.fields)
+        self._kcol = ch.field_slices(cfg.fields)["cycle"][0]
+        shared = mode == "process"
+        self.rows = RowRing(capacity, width, shared=shared)
+        self.frames = RowRing(capacity * 8, FRAME_WIDTH, shared=shared)
+        self._next_k = 0  # the cycle the next bus frames belong to
+        self.stats: dict[str, Any] | None = None
+        self._closed = False
+        self._final_dropped: int | None = None
+        self._proc: Any = None
+        self._thread: threading.Thread | None = None
+        self._events: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._result: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        if mode == "process":
+            # A fresh interpreter (not multiprocessing, which would re-import the caller's
+            # main module): rings by name, events pickled over its stdin by a forwarder thread
+            # that sleeps in queue.get between events, answers as JSON lines on its stdout.
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "gimbal_rt.log.writer"], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE)
+            assert self._proc.stdin is not None
+            pickle.dump((cfg, self.rows.name, self.rows.capacity, width, self.frames.name,
+                         self.frames.capacity, os.getpid()), self._proc.stdin)
+            self._proc.stdin.flush()
+            threading.Thread(target=self._read_answers, name="gimbal-rt-log-answers",
+                             daemon=True).start()
+            self._expect("ready", _START_TIMEOUT_S)
+            self._thread = threading.Thread(target=self._forward, name="gimbal-rt-log-events",
+                                            daemon=True)
+            self._thread.start()
+        else:
+            def main() -> None:
+                try:
+                    self._result.put(("done", serve(cfg, self.rows, self.frames,
+                                                    self._events.get_nowait)))
+                except BaseException as exc:
+                    self._result.put(("error", f"{type(exc).__name__}: {exc}"))
+
+            self._thread = threading.Thread(target=main, name="gimbal-rt-log", daemon=True)
+            self._thread.start()
+
+    def _read_answers(self) -> None:
+        assert self._proc is not None and self._proc.stdout is not None
+        for line in self._proc.stdout:
+            try:
+                kind, value = json.loads(line)
+            except ValueError:
+                continue
+            self._result.put((kind, value))
+        self._result.put(("error", f"writer process ended (exit code {self._proc.wait()})"))
+
+    def _forward(self) -> None:
+        assert self._proc is not None and self._proc.stdin is not None
+        stdin = self._proc.stdin
+        try:
+            while True:
+                item = self._events.get()
+                if item is None:
+                    break
+                pickle.dump(item, stdin)
+                stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass
+        finally:
+            try:
+                stdin.close()
+            except OSError:
+                pass
+
+    def _expect(self, what: str, timeout: float) -> Any:
+        try:
+            kind, value = self._result.get(timeout=timeout)
+        except queue.Empty:
+            raise OSError(errno.EIO, f"the log writer did not answer within {timeout:.0f} s",
+                          self.cfg.path) from None
+        if kind == "error":
+            raise OSError(errno.EIO, f"log writer failed: {value}", self.cfg.path)
+        if kind != what:
+            raise OSError(errno.EIO, f"log writer said {kind!r}, expected {what!r}",
+                          self.cfg.path)
+        return value
+
+    # ------------------------------------------------------------------ the cycle's side
+    def on_cycle(self, row: tuple[float, ...]) -> None:
+        """Hand one record row over (a copy into the ring; no encoding, no I/O)."""
+        self._next_k = int(row[self._kcol]) + 1
+        if not self.rows.put(row) and self.lossless:
+            self._wait_put(self.rows, row)
+
+    @staticmethod
+    def _wait_put(ring: RowRing, row: Any) -> None:
+        """Lockstep only: not a drop, wait for room."""
+        ring.unput_drop()
+        while not ring.put(row):
+            ring.unput_drop()
+            time.sleep(0.0005)
+
+    def on_event(self, event: Any) -> None:
+        """Hand one event over (``k``, ``t``, ``kind``, ``data`` of gimbal_rt's Event)."""
+        self._events.put((int(event.k), float(event.t), str(event.kind), dict(event.data)))
+
+    def update_metadata(self, extra: Mapping[str, str]) -> None:
+        """Metadata keys known only once the run started (the service: the drives' torque
+        quantum); written as a further ``gimbal_rt`` record (see McapFileWriter.metadata).
+        Any thread; not for the cycle's (it copies a dict)."""
+        if self._closed:
+            raise ValueError("McapSink.update_metadata: the sink is closed")
+        self._events.put((METADATA_ITEM, {str(k): str(v) for k, v in extra.items()}))
+
+    def frame_tap(self, t: float, can_id: int, data: bytes, is_rx: bool) -> None:
+        """The hardware's tap: every CAN frame sent or received (classic CAN, <= 8 bytes)."""
+        row = (self._next_k, t, can_id, 1.0 if is_rx else 0.0, len(data),
+               int.from_bytes(data[:4], "little"), int.from_bytes(data[4:8], "little"))
+        if not self.frames.put(row) and self.lossless:
+            self._wait_put(self.frames, row)
+
+    @property
+    def dropped(self) -> int:
+        """Rows and frames refused so far because the queue was full."""
+        if self._final_dropped is not None:
+            return self._final_dropped
+        return self.rows.dropped + self.frames.dropped
+
+    # ------------------------------------------------------------------ end
+    def close(self) -> None:
+        """Hand the end over, wait for the writer to finish the file(s); ``stats`` then says
+        ``files``, ``messages``, ``dropped``."""
+        if self._closed:
+            return
+        self._closed = True
+        self.rows.close_producer()
+        self._events.put(None)
+        try:
+            self.stats = self._expect("done", _CLOSE_TIMEOUT_S)
+        finally:
+            if self._thread is not None:
+                self._thread.join(timeout=10.0)
+            if self._proc is not None:
+                try:
+                    self._proc.wait(timeout=10.0)
+                except subprocess.TimeoutExpired:
+                    self._proc.kill()
+                    self._proc.wait()
+            self._final_dropped = self.rows.dropped + self.frames.dropped
+            self.rows.release()
+            self.frames.release()
+
+    @property
+    def files(self) -> list[str]:
+        return list(self.stats["files"]) if self.stats is not None else []
+
+    def __enter__(self) -> McapSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RotatingMcapSink(McapSink):
+    """The service's log: ``DIRECTORY/PREFIX-<UTC start>-NNNN.mcap``, a new file past
+    ``rotate_bytes`` or ``rotate_s`` of cycle time (at least one of them)."""
+
+    def __init__(self, directory: str | Path, *, prefix: str = "gimbal",
+                 rotate_bytes: int | None = 256 << 20, rotate_s: float | None = 3600.0,
+                 metadata: Mapping[str, str] | None = None, **kw: Any) -> None:
+        if rotate_bytes is None and rotate_s is None:
+            raise ValueError("log rotation: give rotate_bytes or rotate_s")
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        path = Path(directory) / f"{prefix}-{stamp}.mcap"
+        kw.setdefault("time_base_ns", time.time_ns())
+        super().__init__(path, metadata=metadata, rotate_bytes=rotate_bytes,
+                         rotate_s=rotate_s, **kw)

@@ -1,0 +1,312 @@
+"""``gimbal-rt replay --verify`` on the log of ``gimbal-rt run``; ``run --foxglove`` on loopback.
+
+One service run, in a child process (the service installs signal handlers, so it must own a
+main thread): the service of gimbal_rt.service.Service on a python-can ``virtual`` bus, the
+emulated drives (drive_emulator) on the same bus in a thread of that process, its MCAP log in
+a temporary folder, a Foxglove server on a free loopback port. This test, from outside, talks
+to it with a plain zenoh client (the zenoh API itself, loopback, scouting off): a goal, a NaN
+goal (refused), a goal that replaces the first, ``stop``; then SIGTERM. Then:
+- ``replay LOG --verify`` passes on that log (every cycle, wall-clock fields aside);
+- on a copy with one measured input of one cycle moved by 1e-9 rad it exits 1 naming that
+  cycle (the change reaches the outputs of the very cycle it was measured in);
+- the Foxglove server listened on 127.0.0.1 only while the service ran, and is gone when the
+  service's shut-down has closed its sinks (seen from inside the child, before it exits).
+
+Real time is not asked for (priority 0, no mlockall: the machine is shared); the health limits
+are loosened further than in tests/test_service_e2e.py (the drives and the service share one
+interpreter here, and a loaded 2-core VM stalls for whole seconds): nothing but SIGTERM may stop
+this run. The replay then has the goals to follow.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from gimbal_rt.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, /proc/net/tcp) in state LISTEN on ``port``."""
+    out = []
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, st = line.split()[1], line.split()[3]
+            addr, p = local.split(":")
+            if int(p, 16) == port and st == "0A":
+                out.append(addr)
+    return out
+
+
+# ------------------------------------------------------------------ the child (the service)
+def child(work: Path, zport: int) -> int:
+    """The service on a virtual bus with the emulated drives beside it (see the docstring)."""
+    import can
+
+    from drive_emulator.emulator import DriveEmulator, EmulatorConfig
+    from gimbal_rt.service.config import load_config
+    from gimbal_rt.service.service import Service
+
+    cfg_path = work / "svc.toml"
+    cfg_path.write_text(textwrap.dedent(f"""
+        id = "rp"
+        [bus]
+        interface = "virtual"
+        channel = "replay-run-{os.getpid()}"
+        [zenoh]
+        listen = ["tcp/127.0.0.1:{zport}"]
+        [log]
+        directory = "{work / 'logs'}"
+        [realtime]
+        priority = 0
+        lock_memory = false
+        [health]
+        missed_tpdo = 1000
+        overruns = 0
+        heartbeat_factor = 100.0
+        [fieldbus]
+        sync_watchdog = false
+    """))
+    cfg = load_config(str(cfg_path))
+    drive_bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
+    emu = DriveEmulator(drive_bus, EmulatorConfig(q0=(0.1, -0.05, 0.2)))
+    stop = threading.Event()
+    t = threading.Thread(target=emu.serve, args=(stop,), daemon=True)
+    t.start()
+    svc = Service(cfg, foxglove=0)
+    try:
+        code = svc.run()
+    finally:
+        stop.set()
+        t.join(5)
+        drive_bus.shutdown()
+    port = svc.foxglove_bound
+    end = time.monotonic() + 10  # the server's task ends shortly after its stop()
+    while port is not None and _listening(port) and time.monotonic() < end:
+        time.sleep(0.05)
+    print("child: " + json.dumps({"code": code, "foxglove_port": port,
+                                  "listening_after": _listening(port) if port else None}),
+          flush=True)
+    return code
+
+
+# ------------------------------------------------------------------ the test's side
+def _client(port: int) -> Any:
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(cfg)
+
+
+def _query(session: Any, key: str, payload: str) -> Any:
+    for reply in session.get(key, payload=payload, timeout=5.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+        return {"zenoh_error": reply.err.payload.to_bytes().decode(errors="replace")}
+    return None
+
+
+class _Lines:
+    def __init__(self, p: subprocess.Popen[str]) -> None:
+        self.p = p
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        assert self.p.stdout is not None
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, prefix: str, timeout: float) -> str | None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            hit = next((s for s in self.lines if s.startswith(prefix)), None)
+            if hit is not None or self.p.poll() is not None:
+                time.sleep(0.05)
+                return next((s for s in self.lines if s.startswith(prefix)), None)
+            time.sleep(0.02)
+        return None
+
+    def join(self) -> None:
+        self._t.join(10)
+
+
+@pytest.fixture(scope="module")
+def service_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    work = tmp_path_factory.mktemp("replay-run")
+    zport = _free_port()
+    p = subprocess.Popen([sys.executable, __file__, str(work), str(zport)], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    out = _Lines(p)
+    res: dict[str, Any] = {"work": work}
+    session = None
+    try:
+        # start-up (imports, the writer process, the drives' boot) takes seconds on a quiet
+        # machine, a minute or more on a loaded one
+        fox = out.wait_for("foxglove: ws://", 240)
+        ready = out.wait_for("ready:", 240)
+        assert fox is not None and ready is not None, "\n".join(out.lines)
+        fport = int(fox.split("ws://127.0.0.1:")[1].split()[0])
+        res["foxglove_port"] = fport
+        res["listening_while_up"] = _listening(fport)
+        session = _client(zport)
+        key = "gimbal/rp/command"
+        res["first"] = _query(session, key, json.dumps(
+            {"target": [1.0, 1.0, 0.5], "arrive": 1.5, "id": "first"}))
+        time.sleep(0.3)
+        res["nan"] = _query(session, key, '{"target": [NaN, 1.0, 0.5], "arrive": 1.0}')
+        time.sleep(0.3)
+        res["second"] = _query(session, key, json.dumps(
+            {"target": [1.0, -1.0, 0.3], "arrive": 1.0, "tilt": 0.1}))
+        time.sleep(0.6)
+        res["stop"] = _query(session, key, json.dumps({"command": "stop"}))
+        time.sleep(0.5)
+    finally:
+        if session is not None:
+            session.close()
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            res["code"] = p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            res["code"] = p.wait(10)
+        out.join()
+    res["output"] = out.lines
+    line = next((s for s in out.lines if s.startswith("child: ")), None)
+    res["child"] = json.loads(line[len("child: "):]) if line else None
+    res["logs"] = sorted((work / "logs").glob("*.mcap"))
+    return res
+
+
+def _why(res: dict[str, Any]) -> str:
+    return "\n".join(res["output"][-60:])
+
+
+def test_the_service_ran_took_goals_and_stopped_cleanly(service_run: dict[str, Any]) -> None:
+    r = service_run
+    assert r["code"] == 0 and r["child"] is not None and r["child"]["code"] == 0, _why(r)
+    assert r["first"]["ok"] is True and r["second"]["ok"] is True, _why(r)
+    assert r["nan"]["ok"] is False and r["nan"]["error"].startswith("target"), _why(r)
+    assert r["stop"]["ok"] is True, _why(r)
+    assert len(r["logs"]) == 1, _why(r)
+
+
+def test_replay_verify_passes_on_the_log_of_run(service_run: dict[str, Any],
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    log = service_run["logs"][0]
+    assert main(["replay", str(log), "--verify"]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    n = int(out.split(" cycles identical")[0].split()[-1])
+    assert n >= 1500, out  # 1.7 s of goals and commands at 1 kHz, at the least
+
+
+def _copy_with_change(src: Path, dst: Path, k: int) -> None:
+    """dst = src with q_meas[2] of cycle k moved by 1e-9 rad (mcap's reader and writer, json)."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        w = Writer(g)
+        w.start()
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data)
+                for sid, s in summary.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
+                for cid, c in summary.channels.items()}
+        for md in reader.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        for _s, c, m in reader.iter_messages():
+            data = m.data
+            if c.topic == "/gimbal/cycle":
+                obj = json.loads(data)
+                if obj["cycle"] == k:
+                    obj["q_meas"][2] += 1e-9
+                    data = json.dumps(obj).encode()
+            w.add_message(cids[c.id], m.log_time, data, m.publish_time)
+        w.finish()
+
+
+def _goal_cycle(log: Path, goal_id: str) -> int:
+    with open(log, "rb") as f:
+        for _s, _c, m in make_reader(f).iter_messages(topics=["/gimbal/goal"]):
+            obj = json.loads(m.data)
+            if obj["kind"] == "goal_accepted" and obj["data"]["id"] == goal_id:
+                return int(obj["cycle"])
+    raise AssertionError(f"no goal_accepted {goal_id} in {log}")
+
+
+def _stale_cycles(log: Path, axis: int) -> set[int]:
+    """Cycles whose measurement of ``axis`` did not arrive (the ``bridged`` runs the cycle
+    logged: "start" at the first stale cycle, "end" at the first fresh one); the logged value
+    there is the cycle's prediction, not a measured input."""
+    out: set[int] = set()
+    start: int | None = None
+    with open(log, "rb") as f:
+        for _s, _c, m in make_reader(f).iter_messages(topics=["/gimbal/events"]):
+            obj = json.loads(m.data)
+            if obj["kind"] != "bridged" or obj["data"]["axis"] != axis:
+                continue
+            if obj["data"].get("phase") == "start":
+                start = int(obj["cycle"])
+            elif obj["data"].get("phase") == "end" and start is not None:
+                out.update(range(start, int(obj["cycle"])))
+                start = None
+    if start is not None:
+        out.update(range(start, start + 10**6))  # stale until the log ends
+    return out
+
+
+def test_replay_verify_names_the_cycle_of_a_changed_input(
+        service_run: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = service_run["logs"][0]
+    k = _goal_cycle(log, "first") + 200  # mid-motion, where axis 3 was measured
+    stale = _stale_cycles(log, 3)
+    while k in stale:
+        k += 1
+    bad = tmp_path / "bad.mcap"
+    _copy_with_change(log, bad, k)
+    assert main(["replay", str(bad), "--verify"]) == 1
+    err = capsys.readouterr().err
+    assert f"DIFFERS at cycle {k}:" in err, err
+
+
+def test_foxglove_served_on_loopback_only_and_closed_with_the_service(
+        service_run: dict[str, Any]) -> None:
+    r = service_run
+    assert r["listening_while_up"] == ["0100007F"], _why(r)  # 127.0.0.1, nothing else
+    assert r["child"] is not None and r["child"]["foxglove_port"] == r["foxglove_port"]
+    assert r["child"]["listening_after"] == [], _why(r)
+
+
+if __name__ == "__main__":
+    raise SystemExit(child(Path(sys.argv[1]), int(sys.argv[2])))
