@@ -1,0 +1,126 @@
+"""Many gimbals on one key space: deploy/zenoh/router.json5 + service-site.json5, on loopback.
+
+A python zenoh session opened in router mode from the shipped router.json5 (only its listen /
+connect endpoints and dictionary path replaced) joins two "service" sessions g1 and g2, each
+opened from the shipped service-site.json5 (client mode, its own id as user). An operator's
+put to gimbal/g2/goal reaches g2 only; one viewer sees the state of both and can query the
+status of every gimbal with one `gimbal/*/status` get; the router's access control keeps the
+viewer from commanding. The judge is zenoh's router, not code of this project.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+USERS = {"operator": "op-pw-1", "viewer": "view-pw-2", "g1": "g1-pw-3", "g2": "g2-pw-4"}
+SETTLE = 0.5  # s for declarations to reach the router and back
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _set(cfg: zenoh.Config, key: str, value: Any) -> None:
+    cfg.insert_json5(key, json.dumps(value))
+
+
+@pytest.fixture
+def site(tmp_path: Path) -> Iterator[dict[str, Any]]:
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    opened: list[zenoh.Session] = []
+
+    def site_client(user: str, fail_fast: bool = False) -> zenoh.Session:
+        cfg = zenoh.Config.from_file(str(ZENOH_DIR / "service-site.json5"))
+        _set(cfg, "connect/endpoints", [endpoint])
+        if fail_fast:  # the shipped config retries for ever (the router may boot later)
+            _set(cfg, "connect/timeout_ms", 0)
+            _set(cfg, "connect/exit_on_failure", True)
+        _set(cfg, "transport/auth/usrpwd", {"user": user, "password": USERS[user]})
+        s = zenoh.open(cfg)
+        opened.append(s)
+        return s
+
+    try:
+        rcfg = zenoh.Config.from_file(str(ZENOH_DIR / "router.json5"))
+        assert json.loads(rcfg.get_json("mode")) == "router"
+        _set(rcfg, "listen/endpoints", [endpoint])
+        _set(rcfg, "connect/endpoints", [])  # no other site in this test
+        _set(rcfg, "transport/auth/usrpwd/dictionary_file", str(users))
+        opened.append(zenoh.open(rcfg))
+
+        gimbals: dict[str, dict[str, Any]] = {}
+        for gid in ("g1", "g2"):
+            s = site_client(gid)
+            got: dict[str, Any] = {"goals": [], "session": s}
+
+            def on_goal(sample: zenoh.Sample, got: dict[str, Any] = got) -> None:
+                got["goals"].append(json.loads(sample.payload.to_string()))
+
+            def on_query(query: zenoh.Query, gid: str = gid) -> None:
+                # reply on the concrete key: replies to a wildcard get on query.key_expr would
+                # all carry the same key and be consolidated into one
+                query.reply(f"gimbal/{gid}/{str(query.key_expr).rsplit('/', 1)[-1]}",
+                            json.dumps({"ok": True, "id": gid}))
+
+            got["entities"] = [s.declare_subscriber(f"gimbal/{gid}/goal", on_goal),
+                               s.declare_queryable(f"gimbal/{gid}/command", on_query),
+                               s.declare_queryable(f"gimbal/{gid}/status", on_query)]
+            got["state"] = s.declare_publisher(f"gimbal/{gid}/state")
+            gimbals[gid] = got
+        yield {"gimbals": gimbals, "client": site_client}
+    finally:
+        for s in reversed(opened):
+            s.close()
+
+
+def _ids(session: zenoh.Session, key: str, payload: str = "{}") -> list[str]:
+    out = [json.loads(r.ok.payload.to_string())["id"]
+           for r in session.get(key, payload=payload, timeout=1.0) if r.ok is not None]
+    return sorted(out)
+
+
+def test_goal_reaches_only_its_gimbal_and_one_client_sees_all(site: dict[str, Any]) -> None:
+    g = site["gimbals"]
+    operator = site["client"]("operator", fail_fast=True)
+    viewer = site["client"]("viewer", fail_fast=True)
+    states: list[dict[str, Any]] = []
+    _sub = viewer.declare_subscriber("gimbal/*/state",
+                                     lambda s: states.append(json.loads(s.payload.to_string())))
+    time.sleep(SETTLE)
+
+    operator.put("gimbal/g2/goal", json.dumps({"target": [1, 1, 0], "arrive": 5.0, "id": "a"}))
+    # one query, every gimbal that answers (what `gimbal-rt status --all` does)
+    assert _ids(viewer, "gimbal/*/status") == ["g1", "g2"]
+    assert _ids(operator, "gimbal/g2/command", json.dumps({"command": "stop"})) == ["g2"]
+    for gid in ("g1", "g2"):
+        g[gid]["state"].put(json.dumps({"id": gid, "t": 1.0}))
+    # the viewer may read but not command, through the router too
+    viewer.put("gimbal/g1/goal", json.dumps({"target": [1, 0, 0], "arrive": 5.0, "id": "v"}))
+    assert _ids(viewer, "gimbal/g1/command", json.dumps({"command": "stop"})) == []
+    time.sleep(SETTLE)
+
+    assert [x["id"] for x in g["g2"]["goals"]] == ["a"]
+    assert g["g1"]["goals"] == []
+    assert sorted(s["id"] for s in states) == ["g1", "g2"]
+
+
+def test_router_refuses_unknown_users(site: dict[str, Any], tmp_path: Path) -> None:
+    USERS["mallory"] = "guess"
+    try:
+        with pytest.raises(zenoh.ZError):
+            site["client"]("mallory", fail_fast=True)
+    finally:
+        del USERS["mallory"]
