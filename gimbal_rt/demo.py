@@ -19,34 +19,38 @@ MAIN = "table-4-2-faults-ftc.toml"
 COMPARE = ("table-4-2.toml", "table-4-2-faults-noftc.toml")
 
 
-def _run(path: Path) -> Any:
+def _run(scenario: Any) -> Any:
     from gimbal_rt.sim.runner import run_scenario
-    from gimbal_rt.sim.scenario import load_scenario
 
-    return run_scenario(load_scenario(path), bus=True)
+    return run_scenario(scenario, bus="embedded")
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
+    from gimbal_rt.cli import check_writable
     from gimbal_rt.model import openloop
     from gimbal_rt.sim.plots import plot_run
-    from gimbal_rt.sim.record import COLUMNS
+    from gimbal_rt.sim.scenario import load_scenario
     from gimbal_rt.sim.summary import _json_default
 
     out = Path(args.out)
     scenarios = Path(args.scenarios)
+    # Every input is read before the first run starts: a bad file fails now, not minutes in.
+    loaded = {name: load_scenario(scenarios / name) for name in (MAIN, *COMPARE)}
     out.mkdir(parents=True, exist_ok=True)
+    check_writable(out / "summary.json", "--out")
     print(f"running {MAIN} on the embedded fieldbus (3 emulated CiA-402 drives, virtual bus)")
-    main = _run(scenarios / MAIN)
+    from gimbal_rt.log.report import write_report
+    from gimbal_rt.log.simlog import run_scenario_logged
+
+    log = out / (Path(MAIN).stem + ".mcap")  # every cycle and bus frame, MCAP (gimbal_rt.log)
+    main = run_scenario_logged(loaded[MAIN], bus=True, out=log)
     (out / "summary.json").write_text(json.dumps(main.summary, indent=2,
                                                  default=_json_default) + "\n")
-    np.savez_compressed(out / "cycles.npz", data=main.record.data[:main.record.n],
-                        columns=np.array(COLUMNS))
+    page = write_report(log, out / "report")
     files = plot_run(main.record, main.summary, out)
     rows = [(MAIN, main.summary)]
     for name in COMPARE:
-        rows.append((name, _run(scenarios / name).summary))
+        rows.append((name, _run(loaded[name]).summary))
     result = openloop.study(20.0)
     openloop.write_report(result, out / "openloop")
     print()
@@ -65,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"bus load at 1 kHz, 1 Mbit/s: {load['cyclic_nominal_pct']:.1f} % nominal, "
               f"{load['cyclic_worst_pct']:.1f} % worst case (SYNC + PDOs)")
     print()
-    print(f"log (per-cycle record, numpy): {(out / 'cycles.npz').resolve()}")
+    print(f"log (MCAP: every cycle, bus frames, /tf; replay, Foxglove): {log.resolve()}")
+    print(f"HTML report: {page.resolve()}")
     print(f"summary: {(out / 'summary.json').resolve()}")
     print(f"report: {', '.join(str(f.resolve()) for f in files)}")
     print(f"open-loop model study: {(out / 'openloop').resolve()}")

@@ -101,12 +101,14 @@ def test_anti_windup_when_a_goal_saturates_the_torque() -> None:
     for aw in (True, False):
         s = _run({**base, "controller": {"mode": "lpv", "torque_limit": [0.5, 8.3, 0.5],
                                          "anti_windup": aw}})
-        axes = s["axes"]  # type: ignore[index]
+        axes: list[dict[str, float]] = s["axes"]  # type: ignore[assignment]
         for i in (0, 2):
             assert axes[i]["max_abs_torque_nm"] <= 0.5 + 1e-12
         out[aw] = (axes[0]["overshoot_pct"], axes[2]["overshoot_pct"])
-    assert max(out[True]) <= 1.0  # no wind-up: no overshoot
-    assert min(out[False]) > 20.0  # the thesis' law without it overshoots
+    # no wind-up: no overshoot (measured 0.00066 / 0.00011 %; bound 2x)
+    assert max(out[True]) <= 0.0015
+    # the thesis' law without it overshoots: measured 49.8 / 72.4 %, bound at half
+    assert min(out[False]) > 25.0
 
 
 def test_step_is_deterministic_to_the_bit(gains: Gains) -> None:

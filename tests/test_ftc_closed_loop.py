@@ -44,8 +44,16 @@ def test_table_5_1_estimates_converge_within_half_a_second(table_5_1: CycleRecor
     i = axis - 1
     g = (rec.gamma_q if sensor == "position" else rec.gamma_qd)[:, i]
     f = (rec.offset_q if sensor == "position" else rec.offset_qd)[:, i]
+    # Settling (to the thesis' 0.02): measured at most 0.140 s (position) and 0.403 s
+    # (velocity): position bounded at 2x, velocity at the thesis' half second.
+    settle = 0.3 if sensor == "position" else 0.5
+    # Error over the last second of each interval: measured at most 8.2e-4 (position) and
+    # 3.0e-3 (velocity, link 1); bounds at about 2x.
+    final = 1.7e-3 if sensor == "position" else 6e-3
     for t0, t1, gt, ft in TABLE_5_1:
-        assert _settle_time(rec.t, g, f, t0, t1, gt, ft, 0.02) <= 0.5, (t0, gt, ft)
+        assert _settle_time(rec.t, g, f, t0, t1, gt, ft, 0.02) <= settle, (t0, gt, ft)
+        end = (rec.t >= t1 - 1.0) & (rec.t < t1)
+        assert np.max(np.abs(g[end] - gt)) <= final and np.max(np.abs(f[end] - ft)) <= final
 
 
 def test_table_5_1_link1_needs_the_scheduled_input_gain(table_5_1: CycleRecord) -> None:
@@ -72,9 +80,12 @@ def test_table_5_1_no_false_alarm_in_fault_free_stretches(table_5_1: CycleRecord
     rec = table_5_1
     for t0, t1 in ((0, 20), (30, 40), (50, 60)):
         sel = (rec.t >= t0 + 0.5) & (rec.t < t1)
-        assert np.max(np.abs(rec.gamma_q[sel] - 1.0)) <= 0.03
-        assert np.max(np.abs(rec.offset_q[sel])) <= 0.01
+        # measured at most 0.0026 (gamma) and 0.00053 (offset) on the position sensors
+        assert np.max(np.abs(rec.gamma_q[sel] - 1.0)) <= 0.0055
+        assert np.max(np.abs(rec.offset_q[sel])) <= 0.0011
         for i in (0, 1, 2):
+            # measured at most 0.0177 (gamma) and 0.0063 (offset): the thesis' 0.03 and
+            # 0.01 are within 2x
             assert np.max(np.abs(rec.gamma_qd[sel, i] - 1.0)) <= 0.03
             assert np.max(np.abs(rec.offset_qd[sel, i])) <= 0.01
     # Before any fault nothing moved at all, and after a fault the sensors are found healthy
@@ -96,19 +107,26 @@ def tables_5_2_5_5() -> dict[str, dict[str, object]]:
 def test_tables_5_2_5_5_ftc_keeps_pointing_and_without_it_is_worse(
         tables_5_2_5_5: dict[str, dict[str, object]]) -> None:
     rms = {k: v["pointing_error_deg"]["rms"] for k, v in tables_5_2_5_5.items()}  # type: ignore
-    assert rms["ftc"] <= 1.25 * rms["faultfree"]
-    assert rms["noftc"] >= 1.5 * rms["faultfree"]
-    # The estimates at the end match the last interval (40-45 s) of the tables. Position
-    # sensors closely; velocity gains need acceleration, and these slow sines have at most
-    # 0.09 rad/s^2: the offset takes what gamma cannot (exact at the current velocity).
-    want = {(1, "position"): (0.8, 0.2, 0.02), (1, "velocity"): (0.9, 0.15, 0.15),
-            (2, "position"): (0.9, 0.15, 0.02), (2, "velocity"): (0.8, 0.2, 0.05)}
+    # measured 9.265 against 9.276 deg fault-free (0.999): bound 1.02 (issue's line 1.25)
+    assert rms["ftc"] <= 1.02 * rms["faultfree"]
+    assert rms["noftc"] >= 1.5 * rms["faultfree"]  # measured 16.85 deg: 1.82
+    # The estimates at the end match the last interval (40-45 s) of the tables (thesis
+    # Tables 5.2-5.5). Position sensors closely; velocity gains need acceleration, and these
+    # slow sines have at most 0.09 rad/s^2: the offset takes what gamma cannot (exact at the
+    # current velocity). Tolerances (gamma, offset) at about 2x the measured deviations:
+    # q1 (0.0004, 0.0002), qd1 (0.1125, 0.0207), q2 (0.0010, 0.0003), qd2 (0.0097, 0.0008).
+    want = {(1, "position"): (0.8, 0.2, 0.001, 0.001),
+            (1, "velocity"): (0.9, 0.15, 0.23, 0.042),
+            (2, "position"): (0.9, 0.15, 0.0021, 0.001),
+            (2, "velocity"): (0.8, 0.2, 0.02, 0.002)}
     for s in tables_5_2_5_5["ftc"]["ftc"]["sensors"]:  # type: ignore[index]
         if (s["axis"], s["sensor"]) in want:
-            g, f, tol = want[(s["axis"], s["sensor"])]
+            g, f, gtol, ftol = want[(s["axis"], s["sensor"])]
             assert (s["gamma_injected"], s["offset_injected"]) == (g, f)
-            assert s["gamma"] == pytest.approx(g, abs=tol)
-            assert s["offset"] == pytest.approx(f, abs=tol)
+            assert s["gamma"] == pytest.approx(g, abs=gtol)
+            assert s["offset"] == pytest.approx(f, abs=ftol)
+            # never "detected nothing": every injected fault is >= 0.1 from (1, 0)
+            assert max(abs(s["gamma"] - 1.0), abs(s["offset"])) > 0.1, s
         else:
             assert (s["gamma"], s["offset"]) == (1.0, 0.0)
 
@@ -130,11 +148,12 @@ def test_at_rest_nothing_is_invented_and_a_jump_is_still_caught() -> None:
         initial={"q": [0.3, 0.5, 0.2]}, setpoint=[{"at": 0.0, "q": [0.3, 0.5, 0.2]}],
         fault=[{"axis": 2, "sensor": "position", "start": 3.0, "offset": 0.2}]))).run()
     q2 = [s for s in faulty.summary["ftc"]["sensors"] if s["axis"] == 2][0]
-    assert q2["gamma"] == pytest.approx(1.0, abs=0.02)
-    assert q2["gamma"] * 0.5 + q2["offset"] == pytest.approx(0.7, abs=3e-3)
+    assert q2["gamma"] == pytest.approx(1.0, abs=3e-6)  # measured 1.1e-6 from 1
+    # the jumped reading explained at rest: measured 4.2e-6 rad off
+    assert q2["gamma"] * 0.5 + q2["offset"] == pytest.approx(0.7, abs=1e-5)
     rec = faulty.record
     assert rec is not None
-    assert np.max(np.abs(rec.q[:, 1] - 0.5)) < 5e-3  # the true link 2 hardly moved
+    assert np.max(np.abs(rec.q[:, 1] - 0.5)) < 1.2e-3  # hardly moved: measured 0.60 mrad
 
 
 def test_coast_takes_link2_gravity_at_the_observer_not_at_the_jumped_sensor() -> None:
@@ -150,7 +169,7 @@ def test_coast_takes_link2_gravity_at_the_observer_not_at_the_jumped_sensor() ->
             fault=[{"axis": 2, "sensor": "position", "start": 3.0, "offset": 0.2}]))).run().record
         assert rec is not None
         dev[on] = float(np.max(np.abs(rec.q[rec.t >= 3.0, 1] - 0.5)))
-    assert dev[True] < 1e-4 < 1e-3 < dev[False]
+    assert dev[True] < 1.1e-5 < 1e-3 < dev[False]  # measured 5.3e-6 and 2.18e-3 rad
 
 
 def test_start_up_grace_period() -> None:
@@ -174,7 +193,7 @@ def test_start_up_grace_period() -> None:
     assert np.all(rec.offset_q[grace] == 0.0) and np.all(rec.gamma_qd[grace] == 1.0)
     assert all(u == m for u, m in seen[:1000])  # raw sensor in the loop during the grace
     assert any(u != m for u, m in seen[1000:])  # q_hat afterwards
-    assert rec.offset_q[-1, 0] == pytest.approx(0.1, abs=0.01)
+    assert rec.offset_q[-1, 0] == pytest.approx(0.1, abs=2.2e-4)  # measured 1.08e-4 off
 
 
 def test_open_loop_mode_does_not_let_faults_move_the_gimbal() -> None:
@@ -201,9 +220,11 @@ def test_thesis_alternatives_only_compare() -> None:
                                    ftc=dataclasses.replace(sc.controller.ftc, **kw))
         s = SimRunner(dataclasses.replace(sc, controller=ctrl), record=False).run().summary
         rms[name] = s["pointing_error_deg"]["rms"]
-    assert rms["pinv+comp"] > 1.4 * rms["rls"]
+    # measured (deg): rls 9.2646, pinv 9.2679, rls+comp 10.444 (1.127), pinv+comp 45.96
+    # (4.96); ratio bounds at half the measured excess
+    assert rms["pinv+comp"] > 2.5 * rms["rls"]
     assert rms["pinv"] >= rms["rls"]
-    assert rms["rls+comp"] >= 0.99 * rms["rls"]
+    assert rms["rls+comp"] >= 1.06 * rms["rls"]
 
 
 def test_table_4_2_path_low_residual_gate_without_false_alarms() -> None:
@@ -214,6 +235,7 @@ def test_table_4_2_path_low_residual_gate_without_false_alarms() -> None:
     error is within 25 % of the fault-free run's (0.0332 against 0.0272 deg: 1.22)."""
     clean = SimRunner(load_scenario(SCENARIOS / "table-4-2-ftc.toml"), record=False)
     clean_rms = clean.run().summary["pointing_error_deg"]["rms"]
+    assert clean_rms < 0.055  # measured 0.0272 deg
     ftc = getattr(clean.controller, "ftc", None)
     assert ftc is not None
     assert [(a.est_q.updates, a.est_qd.updates) for a in ftc.axes] == [(0, 0)] * 3

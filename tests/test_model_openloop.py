@@ -22,5 +22,15 @@ def test_openloop_command_writes_report(tmp_path: Path, capsys) -> None:  # type
 
 
 def test_openloop_rejects_bad_duration(capsys) -> None:  # type: ignore[no-untyped-def]
-    assert main(["openloop", "--duration", "-1"]) == 2
-    assert "--duration must be > 0" in capsys.readouterr().err
+    for bad in ("-1", "0", "1e5", "nan"):
+        assert main(["openloop", "--duration", bad, "--out", "/nonexistent/never"]) == 2
+        err = capsys.readouterr().err
+        assert "--duration: must be in (0, 600] s" in err and err.count("\n") == 1
+
+
+def test_openloop_refuses_an_unusable_out_before_the_study(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["openloop", "--out", str(f)]) == 2
+    assert f"--out {f}: not a folder" in capsys.readouterr().err
+    assert f.read_text() == "x"  # nothing written

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-sim = pytest.importorskip("gimbal_rt.sim.runner")
-scen = pytest.importorskip("gimbal_rt.sim.scenario")
+import gimbal_rt.sim.runner as sim
+import gimbal_rt.sim.scenario as scen
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -32,13 +32,17 @@ def _toml(name: str) -> dict[str, Any]:
 
 
 @pytest.mark.slow
-def test_default_reaches_every_waypoint_within_half_a_degree() -> None:
+def test_default_reaches_every_waypoint_within_a_twentieth_of_a_degree() -> None:
     s = _run("table-4-2.toml")
     goals = s["goals"]
     assert len(goals) == 4 and all(g["accepted"] for g in goals)
-    assert all(g["error_deg_at_arrive"] <= 0.5 for g in goals), goals
-    assert s["pointing_error_deg"]["rms"] < 0.5
-    assert max(a["max_abs_torque_nm"] for a in s["axes"]) < 8.3  # never saturates
+    # Bounds at about 2x the measured figures (deterministic run, no noise to allow for).
+    # Measured: 0.0293 deg at arrival (worst goal, the first; the others <= 0.0006 deg).
+    assert all(g["error_deg_at_arrive"] <= 0.06 for g in goals), goals
+    assert s["pointing_error_deg"]["rms"] < 0.026  # measured 0.0131 deg
+    assert s["pointing_error_deg"]["max"] < 0.09  # measured 0.0443 deg
+    # measured 0.949 N m (link 2): far below the 8.3 N m saturation
+    assert max(a["max_abs_torque_nm"] for a in s["axes"]) < 1.9
 
 
 @pytest.mark.slow
@@ -47,9 +51,14 @@ def test_continuous_reference_tracks_better_than_5_hz() -> None:
     reference at 5 Hz (zero-order hold) costs tracking; 1 kHz is the better default."""
     fast = _run("table-4-2-noff.toml")
     slow = _run("table-4-2-noff.toml", {"sample_rate_hz": 5.0})
-    assert fast["pointing_error_deg"]["max"] < slow["pointing_error_deg"]["max"]
-    assert all(f["error_deg_at_arrive"] < s_["error_deg_at_arrive"]
+    # Measured: max 19.53 deg against 21.30 deg (ratio 0.917); at arrival 0.87-0.88 of the
+    # 5 Hz error on every goal. Bounds at half the measured gain.
+    assert fast["pointing_error_deg"]["max"] < 0.96 * slow["pointing_error_deg"]["max"]
+    assert all(f["error_deg_at_arrive"] < 0.94 * s_["error_deg_at_arrive"]
                for f, s_ in zip(fast["goals"], slow["goals"], strict=True))
+    # Without feed-forward the lag is large (RMS 8.11 deg measured); a tenfold worse
+    # tracking still fails this.
+    assert fast["pointing_error_deg"]["rms"] < 16.0
 
 
 @pytest.mark.slow
@@ -59,5 +68,9 @@ def test_thesis_fault_experiment_on_the_table_4_2_path() -> None:
     without FTC they cost clearly more (at least double)."""
     rms = {name: _run(f"table-4-2-thesis-ts0.6-5hz{name}.toml")["pointing_error_deg"]["rms"]
            for name in ("", "-faults-noftc", "-ftc", "-faults-ftc")}
-    assert rms["-faults-ftc"] <= 1.25 * rms["-ftc"], rms
-    assert rms["-faults-noftc"] >= 2.0 * rms[""], rms
+    # Measured: 2.0940 with the faults against 2.0952 deg fault-free (ratio 0.9995): the
+    # faults cost nothing measurable; bound 1.02 (the issue's line was 1.25).
+    assert rms["-faults-ftc"] <= 1.02 * rms["-ftc"], rms
+    # Measured: 17.31 deg without FTC against 2.094 deg (ratio 8.26); bound at half of it.
+    assert rms["-faults-noftc"] >= 4.0 * rms[""], rms
+    assert rms[""] < 4.2, rms  # measured 2.094 deg (0.6 s controller, 5 Hz planner)

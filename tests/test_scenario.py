@@ -1,24 +1,182 @@
-"""Scenario files: every shipped one loads; bad input gets a clear error naming the key."""
+"""Scenario files: one reader (gimbal_rt.sim.scenario) for ``gimbal-rt sim`` and
+``drive-emulator --scenario``; every shipped file is accepted by both, the two agree on what a
+file says about the drives, and bad input gets a clear error naming the key."""
 
 from __future__ import annotations
 
 import math
+import signal
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import can
 import pytest
 
-from gimbal_rt.sim.scenario import ScenarioError, load_scenario, scenario_from_dict
+from drive_emulator import cli as emulator_cli
+from drive_emulator.emulator import DriveEmulator, EmulatorConfig
+from gimbal_rt.model import default_params
+from gimbal_rt.sim.hardware import ModelHardware
+from gimbal_rt.sim.scenario import DT, ScenarioError, load_scenario, scenario_from_dict
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-MINE = sorted(p for p in SCENARIOS.glob("*.toml")
-              if not p.name.startswith("table-4-2") and ".gains" not in p.name)
+SHIPPED = sorted(SCENARIOS.glob("*.toml"))
+
+# What the drive-emulator's old parser refused: [sensors], [initial] qd, a fault without end;
+# and keys that are the controller's business only ([controller], [ftc], [planner], [[goal]]).
+RICH = """
+name = "rich"
+duration = 2.0
+seed = 12345
+[initial]
+q = [0.3, -0.2, 0.1]
+qd = [0.05, 0.0, -0.1]
+[sensors]
+position_counts_per_rev = 65536
+velocity_noise_std = 0.002
+[controller]
+mode = "lpv-ftc"
+[ftc]
+memory = 0.2
+[planner]
+[[goal]]
+at = 0.0
+target = [1.0, 0.0, 0.0]
+arrive = 1.0
+[[fault]]
+axis = 1
+sensor = "position"
+start = 0.0
+end = 0.002
+gain = 0.5
+offset = 0.01
+[[fault]]
+axis = 2
+sensor = "velocity"
+start = 0.003
+gain = 1.5
+drift = 0.2
+"""
 
 
-@pytest.mark.parametrize("path", MINE, ids=lambda p: p.name)
+@pytest.fixture
+def rich(tmp_path: Path) -> Path:
+    path = tmp_path / "rich.toml"
+    path.write_text(RICH)
+    return path
+
+
+@pytest.fixture
+def keep_signals() -> Iterator[None]:
+    """drive-emulator's main installs SIGINT/SIGTERM handlers; give pytest its own back."""
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in old.items():
+        signal.signal(s, h)
+
+
+def test_every_shipped_file_is_tested() -> None:
+    # 18 shipped when the reader became one; a new file is covered by the glob automatically.
+    assert len(SHIPPED) >= 18, [p.name for p in SHIPPED]
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_shipped_scenarios_load(path: Path) -> None:
     sc = load_scenario(path)
     assert sc.duration > 0 and sc.cycles == round(sc.duration * 1000)
+    if sc.gains_file is not None:
+        assert sc.gains_file.is_file(), sc.gains_file
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+@pytest.mark.usefixtures("keep_signals")
+def test_drive_emulator_accepts_every_shipped_scenario(
+        path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sc = load_scenario(path)
+    code = emulator_cli.main(["-i", "virtual", "-c", f"scenario-{path.stem}", "--scenario",
+                              str(path), "--duration", "0.01"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert err == ""
+    assert (f"1 ms per SYNC, seed {sc.seed}, {len(sc.faults)} scenario sensor fault(s)"
+            in out), out
+
+
+def _emulator(cfg: EmulatorConfig) -> tuple[DriveEmulator, can.BusABC]:
+    bus = can.Bus(interface="virtual", channel="scenario-agree", receive_own_messages=False)
+    return DriveEmulator(bus, cfg, boot=False), bus
+
+
+@pytest.mark.parametrize("name", [p.name for p in SHIPPED] + ["rich"])
+def test_both_programs_agree_on_the_drives(name: str, rich: Path) -> None:
+    """drive-emulator's EmulatorConfig against the busless ModelHardware of gimbal-rt sim:
+    same initial state, seed, sensors and faults, and so the same readings, bit for bit."""
+    path = rich if name == "rich" else SCENARIOS / name
+    cfg = emulator_cli.config_from_scenario(path)
+    model = ModelHardware(load_scenario(path), default_params())
+    assert cfg.period == DT == model.plant.dt
+    assert (cfg.q0, cfg.qd0) == (model.plant.state[:3], model.plant.state[3:])
+    assert cfg.seed == model.sensors.seed
+    assert cfg.sensor_config == model.sensors.config
+    assert cfg.faults == model.sensors.faults
+    emu, bus = _emulator(cfg)
+    try:
+        assert emu.plant.state == model.plant.state
+        # The same true trajectory through both sensor models, at every fault's edges.
+        ks = sorted({0, 1, 2, 3, 4} | {k for f in cfg.faults for k in
+                                       (round(f.start / DT), round(f.start / DT) + 1)
+                                       if k < round(load_scenario(path).duration / DT)})
+        faulty = 0
+        for j, k in enumerate(ks):
+            q = (0.3 + 1e-3 * j, -0.2 + 2e-3 * j, 0.1 - 1e-3 * j)
+            emu.sensors.sample(q, q, k)
+            model.sensors.sample(q, q, k)
+            assert emu.sensors.q_meas == model.sensors.q_meas, k
+            assert emu.sensors.qd_meas == model.sensors.qd_meas, k
+            faulty += emu.sensors.q_meas != emu.sensors.q_clean
+            faulty += emu.sensors.qd_meas != emu.sensors.qd_clean
+        # The faults are in effect in both, not vacuously absent.
+        assert (faulty > 0) == bool(cfg.faults)
+        # Same plant (parameters, integrator): same motion under the same torques.
+        for _ in range(5):
+            emu.plant.step([0.5, -0.3, 0.2])
+            model.plant.step([0.5, -0.3, 0.2])
+        assert emu.plant.state == model.plant.state
+    finally:
+        bus.shutdown()
+
+
+def test_rich_scenario_reaches_the_drives(rich: Path) -> None:
+    cfg = emulator_cli.config_from_scenario(rich, (2, 3))
+    assert cfg.nodes == (2, 3) and cfg.seed == 12345
+    assert cfg.q0 == (0.3, -0.2, 0.1) and cfg.qd0 == (0.05, 0.0, -0.1)
+    assert cfg.sensor_config.position_counts_per_rev == 65536
+    assert cfg.sensor_config.velocity_noise_std == 0.002 and cfg.sensor_config.dt == DT
+    assert [(f.axis, f.sensor, f.end) for f in cfg.faults] == [
+        (1, "position", 0.002), (2, "velocity", math.inf)]
+
+
+@pytest.mark.parametrize("text, key", [
+    ("duration = 1.0\n[[fault]]\naxis = 1\nsensor = 'position'\nstart = 0.0\ngain = 0.04\n",
+     "fault[0].gain"),
+    ("duration = 1.0\n[[fault]]\naxis = 1\nsensor = 'position'\nstart = 0.0\ngain = 25.0\n",
+     "fault[0].gain"),
+    ("duration = 1.0\n[planner]\nblend_s = 1.0\n", "planner"),
+    ("duration = 1.0\n[controller]\nmode = 'pid'\n", "controller.mode"),
+    ("seed = 1\n", "duration"),
+])
+@pytest.mark.usefixtures("keep_signals")
+def test_both_programs_refuse_alike(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    text: str, key: str) -> None:
+    """One reader, so one verdict: drive-emulator's error line is the reader's message."""
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert f"{path}: {key}" in str(info.value)
+    assert emulator_cli.main(["--scenario", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"drive-emulator: error: {info.value}\n"
 
 
 def test_defaults_and_design_md_example() -> None:

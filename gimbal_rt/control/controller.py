@@ -5,7 +5,7 @@ Owns :class:`GimbalController`: ``step(q_meas, qd_meas, q_ref) -> tau`` with mod
 - ``"lpv-ftc"``: the final FTC scheme of Fig 5.15 in front of them (the loop closes on the
   fault-free position estimate and the virtual velocity sensor).
 It also remembers the torques it has commanded, because the observers need the torque that
-acted over the last period: with the fieldbus timing of DESIGN.md (tau_k computed from the
+acted over the last period: with the fieldbus timing of docs/design.md (tau_k computed from the
 sensors of SYNC k takes effect at SYNC k + delay), that is tau_{k-1-delay}. Pure: no I/O, no
 clock, no allocation per step, deterministic to the bit. Must not read sensors or talk to a bus.
 """

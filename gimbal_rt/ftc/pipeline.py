@@ -14,7 +14,7 @@ The velocity observer is fed with the fault-free q_hat, not with the position se
 position fault cannot leak into the velocity estimate (thesis 5.3). Must not compute torques and
 must not touch sensors or buses: it sees numbers.
 
-Timing (the fieldbus loop's, DESIGN.md): the sensors of SYNC k describe the state at t_k; the
+Timing (the fieldbus loop's, docs/design.md): the sensors of SYNC k describe the state at t_k; the
 torque that acted over [t_{k-1}, t_k] is the one computed ``delay_cycles + 1`` cycles earlier,
 which the caller passes. Each observer is advanced over [t_{k-1}, t_k] (exact ZOH/FOH, see
 observer.py) and so gives the estimate at t_k, the instant of the measurements.

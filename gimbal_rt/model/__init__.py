@@ -1,6 +1,6 @@
 """The gimbal model: the one place the physics lives (thesis ch. 2 and 3.1-3.2).
 
-Public API (DESIGN.md "Model API"): ``forward_kinematics(q)``, ``mass_matrix(q)``,
+Public API (docs/design.md "Model API"): ``forward_kinematics(q)``, ``mass_matrix(q)``,
 ``coriolis_matrix(q, qd)``, ``gravity_torque(q)``, each on numpy arrays in SI units, plus the
 plant integrator and the control-oriented model. Everything else in the project (emulator
 physics, synthesis, observers, planner feed-forward) takes its physics from here.

@@ -147,11 +147,20 @@ def write_report(result: dict[str, Any], out: Path) -> list[Path]:
     return files
 
 
+#: s; the study keeps every step of four runs in memory (about 200 B per step)
+MAX_DURATION = 600.0
+
+
 def run(args: argparse.Namespace) -> int:
-    if not args.duration > 0:
-        raise ValueError(f"--duration must be > 0, got {args.duration}")
+    # Checked before the study runs: a bad value or folder costs nothing.
+    if not 0 < args.duration <= MAX_DURATION:
+        raise ValueError(f"--duration: must be in (0, {MAX_DURATION:g}] s, got {args.duration}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: not a folder")
+    out.mkdir(parents=True, exist_ok=True)  # OSError (unwritable): one line from gimbal-rt
     result = study(args.duration)
-    files = write_report(result, Path(args.out))
+    files = write_report(result, out)
     print(json.dumps(result["numbers"]["link2_velocity_vs_full"], indent=2))
     print(f"open-loop study written to {Path(args.out).resolve()}: "
           + ", ".join(f.name for f in files))

@@ -124,14 +124,26 @@ def _link(table: Any, where: str) -> LinkParams:
 
 
 def params_from_dict(data: dict[str, Any], source: str = "params") -> GimbalParams:
-    """Validate a parsed parameter document (see gimbal_params.toml) into :class:`GimbalParams`."""
-    _check_keys(data, {"link1", "link2", "link3", "friction", "environment"}, source)
+    """Validate a parsed parameter document (see gimbal_params.toml) into :class:`GimbalParams`.
+
+    Errors read ``SOURCE: key: what`` (``p.toml: link2.mass: must be > 0, got -1.0``)."""
+    try:
+        return _params(data)
+    except ParamsError as exc:
+        raise ParamsError(f"{source}: {exc}") from None
+
+
+def _params(data: dict[str, Any]) -> GimbalParams:
+    unknown = sorted(set(data) - {"link1", "link2", "link3", "friction", "environment"})
+    if unknown:
+        raise ParamsError(f"unknown key(s) {', '.join(unknown)}")
     for key in ("link1", "link2", "link3", "friction", "environment"):
         if key not in data:
-            raise ParamsError(f"{source}: missing table [{key}]")
+            raise ParamsError(f"{key}: missing (a [{key}] table is required)")
     friction, env = data["friction"], data["environment"]
-    if not isinstance(friction, dict) or not isinstance(env, dict):
-        raise ParamsError(f"{source}: [friction] and [environment] must be tables")
+    for key, table in (("friction", friction), ("environment", env)):
+        if not isinstance(table, dict):
+            raise ParamsError(f"{key}: expected a table, got {type(table).__name__}")
     _check_keys(friction, {"viscous"}, "friction")
     _check_keys(env, {"gravity"}, "environment")
     return GimbalParams(

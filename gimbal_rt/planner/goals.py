@@ -5,7 +5,7 @@ Owns :class:`Goal`, :class:`GoalError` and :func:`validate_goal`, which turns a 
 offending field. Validation needs only the configuration, never the planner's state: checks that
 depend on the current motion (limits, queue order) are the planner's. Must not plan.
 
-Fields (DESIGN.md "Scenario file" / "zenoh"):
+Fields (docs/design.md "Scenario file" / "zenoh"):
 - ``target``: [x, y, z], the point to look at in the world frame of Table 4.1 (z up), m;
 - ``tilt``: image rotation, rad (default 0; q3 = -tilt, Eq 4.5);
 - ``arrive``: seconds after receipt when the camera must point at the target (required);
@@ -83,7 +83,8 @@ def validate_goal(obj: Any, cfg: PlannerConfig) -> Goal:
         raise GoalError("goal", f"expected a table/object, got {type(obj).__name__}")
     unknown = sorted(str(k) for k in obj if k not in GOAL_FIELDS)
     if unknown:
-        raise GoalError(unknown[0], f"unknown key (goal keys are: {', '.join(GOAL_FIELDS)})")
+        raise GoalError(unknown[0], f"unknown key {unknown[0]!r} (goal keys are: "
+                        f"{', '.join(GOAL_FIELDS)})")
 
     if "target" not in obj:
         raise GoalError("target", "missing (required): [x, y, z] in m, world frame")

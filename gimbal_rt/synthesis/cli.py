@@ -1,8 +1,11 @@
 """The ``gimbal-rt synth`` sub-command: model + spec -> verified gains file and pole table.
 
-Owns only argument handling and exit codes; ``gimbal_rt/cli.py`` (the integrator's) calls
-:func:`register`. Exit codes: 0 designed and verified; 2 bad input (params, spec) or a spec
-that cannot be met (the message names the design, link, vertex and constraint).
+Owns only argument handling and exit codes; ``gimbal_rt/cli.py`` calls :func:`register`.
+Exit codes: 0 designed and verified; 2 bad input or a spec that cannot be met, as one line on
+stderr: ``gimbal-rt synth: error: FILE: key: what`` (a bad ``--params`` or ``--spec`` file,
+an ``--out`` that cannot be written), ``gimbal-rt synth: error: infeasible: ...`` (naming the
+design, link, vertex and constraint). Inputs and ``--out`` are checked before the synthesis
+(seconds of LMI solving) starts.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gimbal_rt.cli import check_writable
     from gimbal_rt.model import ParamsError, load_params
     from gimbal_rt.synthesis.design import synthesize
     from gimbal_rt.synthesis.gains import save_gains
@@ -44,26 +48,40 @@ def run(args: argparse.Namespace) -> int:
     try:
         params = load_params(args.params) if args.params else None
         spec = load_spec(args.spec) if args.spec else None
-        gains = synthesize(params, spec)
+        if args.out:
+            check_writable(args.out, "--out")
     except (ParamsError, SpecError) as exc:
-        print(f"gimbal-rt synth: {exc}", file=sys.stderr)
-        return 2
+        path = args.params if isinstance(exc, ParamsError) else args.spec
+        return _fail(_in_file(str(path), str(exc)))
+    except ValueError as exc:
+        return _fail(str(exc))
+    try:
+        gains = synthesize(params, spec)
     except SynthesisError as exc:
-        print(f"gimbal-rt synth: infeasible: {exc}", file=sys.stderr)
-        return 2
+        return _fail(f"infeasible: {exc}")
     if not args.quiet:
         print(format_report(gains))
     if args.out:
         try:
             save_gains(gains, args.out)
         except OSError as exc:
-            print(f"gimbal-rt synth: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
-            return 2
+            return _fail(f"--out {args.out}: cannot write ({exc.strerror or exc})")
         if not args.quiet:
             print(f"\nwrote {args.out}")
     elif not args.quiet:
         print("\n(no gains file written: use --out FILE)")
     return 0
+
+
+def _in_file(path: str, msg: str) -> str:
+    """``msg`` as ``FILE: key: what``: the file name first, once."""
+    return msg if msg.startswith(f"{path}:") else f"{path}: {msg}"
+
+
+def _fail(msg: str) -> int:
+    one_line = "; ".join(line.strip() for line in msg.splitlines() if line.strip())
+    print(f"gimbal-rt synth: error: {one_line}", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:
