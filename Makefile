@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test bench lint derive clean
+.PHONY: demo test bench reliability lint derive clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,7 +21,11 @@ test: lint
 	$(BIN)/python -m pytest -q tests --ignore=tests/bench
 
 bench: $(STAMP)
-	$(BIN)/python -m pytest -q tests/bench --benchmark-only --benchmark-columns=min,median,mean,max,rounds
+	$(BIN)/python -m pytest -q -s tests/bench --benchmark-columns=min,median,mean,max,rounds
+
+# The fault campaign (tests/reliability/README.md): prints its table, writes out/reliability.
+reliability: $(STAMP)
+	$(BIN)/python -m tests.reliability.campaign --out $(OUT)/reliability
 
 demo: $(STAMP)
 	$(BIN)/gimbal-rt demo --out $(OUT)/demo
