@@ -6,10 +6,8 @@ synthesis never ran, no output folder was made, an existing output file was not 
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -80,14 +78,6 @@ def no_bus(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Any]]:
 
     monkeypatch.setattr(can, "Bus", refuse)
     return opened
-
-
-@pytest.fixture
-def keep_signals() -> Iterator[None]:
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in old.items():
-        signal.signal(s, h)
 
 
 # ---------------------------------------------------------------------------- gimbal-rt sim

@@ -20,60 +20,22 @@ loaded VM without SCHED_FIFO are those of tests/test_service_e2e.py.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
 import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import pytest
+from helpers.netns import needs_msgpack, needs_unshare, run_driver_in_netns
+from helpers.procs import Proc
 
 ROOT = Path(__file__).resolve().parent.parent
 ROUTER = "tcp/127.0.0.1:7500"
 BUSES = {"g1": ("239.74.163.2", 43113), "g2": ("239.74.163.4", 43115)}
 TARGET = (1.0, 1.0, 0.5)
-
-
-class _Proc:
-    def __init__(self, name: str, argv: list[str], log: Path, env: dict[str, str]) -> None:
-        self.lines: list[str] = []
-        self._log = log.open("a")
-        self.name = name
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True, cwd=ROOT, env={**os.environ, **env}, bufsize=1)
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip("\n"))
-            self._log.write(f"[{self.name}] {line}")
-            self._log.flush()
-
-    def wait_line(self, words: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end and self.p.poll() is None:
-            if any(words in s for s in self.lines):
-                return True
-            time.sleep(0.05)
-        return any(words in s for s in self.lines)
-
-    def stop(self, sig: int = signal.SIGKILL) -> None:
-        if self.p.poll() is None:
-            self.p.send_signal(sig)
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._t.join(5)
 
 
 def _cli(*args: str) -> tuple[int, str, str]:
@@ -88,7 +50,7 @@ def driver(out: Path) -> None:
     work = out.parent
     log = work / "processes.log"
     res: dict[str, Any] = {}
-    procs: list[_Proc] = []
+    procs: list[Proc] = []
     sessions: list[Any] = []
     try:
         rcfg = zenoh.Config()
@@ -100,7 +62,7 @@ def driver(out: Path) -> None:
         services = {}
         for gid, (group, port) in BUSES.items():
             env = {"CAN_CONFIG": json.dumps({"port": port})}
-            emu = _Proc(f"emu-{gid}", [sys.executable, "-m", "drive_emulator.cli", "-i",
+            emu = Proc(f"emu-{gid}", [sys.executable, "-m", "drive_emulator.cli", "-i",
                                        "udp_multicast", "-c", group], log, env)
             procs.append(emu)
             cfg = work / f"{gid}.toml"
@@ -121,12 +83,12 @@ def driver(out: Path) -> None:
                 [fieldbus]
                 sync_watchdog = false
             """))
-            res[f"emu_{gid}"] = emu.wait_line("nodes 1 2 3", 30)
-            svc = _Proc(gid, [sys.executable, "-m", "gimbal_rt.cli", "run", "--config",
+            res[f"emu_{gid}"] = emu.wait_line("nodes 1 2 3", 30, step=0.05)
+            svc = Proc(gid, [sys.executable, "-m", "gimbal_rt.cli", "run", "--config",
                               str(cfg)], log, env)
             procs.append(svc)
             services[gid] = svc
-        res["ready"] = {gid: s.wait_line("ready:", 40) for gid, s in services.items()}
+        res["ready"] = {gid: s.wait_line("ready:", 40, step=0.05) for gid, s in services.items()}
         if not all(res["ready"].values()):
             return
         viewer_cfg = zenoh.Config()
@@ -166,12 +128,15 @@ def driver(out: Path) -> None:
                     break
                 res["reset"].setdefault(gid, []).append(_cli("fault-reset", "--id", gid)[0])
                 time.sleep(1.0)
-        start = {gid: list(states[gid]["q"]) for gid in states}
+        start = {gid: list(states[gid]["q_ref"]) for gid in states}
         res["goal"] = _cli("goal", *map(str, TARGET), "--arrive", "1.0", "--id", "g2",
                            "--goal-id", "only-g2", "--timeout", "5")
         time.sleep(2.5)
-        res["moved_rad"] = {gid: max(abs(a - b) for a, b in zip(states[gid]["q"], start[gid],
-                                                                 strict=True))
+        # The reference says where a gimbal was told to go: whether it got there is the
+        # end-to-end test's business (tracking on a loaded VM, or a gimbal stopped by its
+        # health checks, would blur "which gimbal took the goal").
+        res["moved_rad"] = {gid: max(abs(a - b) for a, b in zip(states[gid]["q_ref"],
+                                                                 start[gid], strict=True))
                             for gid in start}
         res["goal_events"] = goals_seen
         res["final_state"] = {gid: states[gid].get("state") for gid in states}
@@ -185,24 +150,11 @@ def driver(out: Path) -> None:
         out.write_text(json.dumps(res, indent=1, default=str))
 
 
-def _unshare_works() -> bool:
-    try:
-        return subprocess.run(["unshare", "-rn", "true"], timeout=10).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
-
-
-@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
-@pytest.mark.skipif(importlib.util.find_spec("msgpack") is None,
-                    reason="python-can's udp_multicast needs msgpack (python-can[multicast])")
+@needs_unshare
+@needs_msgpack
 def test_two_services_behind_one_router(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
-    script = ("set -e; ip link set lo up; ip link set lo multicast on; "
-              f"ip route add 224.0.0.0/4 dev lo; {sys.executable} {__file__} {out}")
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", script], capture_output=True, text=True,
-                       timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    logs = (tmp_path / "processes.log").read_text() if (tmp_path / "processes.log").exists() \
-        else ""
+    r, logs = run_driver_in_netns(__file__, out, timeout=120)
     assert r.returncode == 0 and out.exists(), r.stderr + logs[-4000:]
     res = json.loads(out.read_text())
     why = json.dumps(res, indent=1)[:4000] + "\n" + logs[-3000:]
@@ -213,9 +165,10 @@ def test_two_services_behind_one_router(tmp_path: Path) -> None:
     assert listed == ["g1", "g2"], why
     code, stdout, _ = res["goal"]
     assert code == 0 and "accepted id only-g2" in stdout, why
-    # g2 moved towards the target (the goal turns axis 1 by about 0.8 rad), g1 did not
-    assert res["moved_rad"]["g2"] > 0.2, why
-    assert res["moved_rad"]["g1"] < 0.05, why  # holding on a loaded VM: 0.025 rad seen
+    # g2's reference moved towards the target (the goal turns axis 1 by about 0.8 rad, and
+    # 2.5 s is past its 1 s arrival); g1's reference did not move at all
+    assert res["moved_rad"]["g2"] > 0.4, why
+    assert res["moved_rad"]["g1"] == 0.0, why
     assert res["goal_events"]["g1"] == [] and "goal_accepted" in res["goal_events"]["g2"], why
 
 

@@ -25,6 +25,8 @@ import pytest
 
 from gimbal_rt.notify import Notifier, Watchdog, watchdog_interval
 
+from helpers.netns import LO_MULTICAST, needs_unshare
+
 WATCHDOG_USEC = 100_000  # 0.1 s deadline -> keep-alive every 0.05 s (half, sd_watchdog_enabled(3))
 INTERVAL = WATCHDOG_USEC / 2e6
 
@@ -201,18 +203,7 @@ SERVICE_WATCHDOG_USEC = 200_000  # keep-alive every 0.1 s
 SERVICE_INTERVAL = SERVICE_WATCHDOG_USEC / 2e6
 
 
-def _unshare_works() -> bool:
-    import shutil
-
-    if shutil.which("unshare") is None:
-        return False
-    try:
-        return subprocess.run(["unshare", "-rn", "true"], timeout=10).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
-
-
-@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
+@needs_unshare
 def test_service_ready_then_watchdog_stops_when_its_cycle_hangs(tmp_path: Path) -> None:
     """`gimbal-rt run` itself (drive-emulator beside it on udp_multicast, in a private
     namespace; the notify socket is a path, so it crosses the namespace): READY=1, keep-alives
@@ -223,7 +214,7 @@ def test_service_ready_then_watchdog_stops_when_its_cycle_hangs(tmp_path: Path) 
     cfg.write_text(SERVICE_TOML)
     pidfile = tmp_path / "svc.pid"
     py = sys.executable
-    script = (f"ip link set lo up; ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo;"
+    script = (f"{LO_MULTICAST};"
               f" {py} -m drive_emulator.cli -i udp_multicast > {tmp_path}/emu.log 2>&1 & EMU=$!;"
               f" {py} -m gimbal_rt.cli run --config {cfg} > {tmp_path}/svc.log 2>&1 & SVC=$!;"
               f" echo $SVC > {pidfile}; wait $SVC; kill $EMU; wait $EMU")

@@ -11,7 +11,6 @@ viewer from commanding. The judge is zenoh's router, not code of this project.
 from __future__ import annotations
 
 import json
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,19 +19,11 @@ from typing import Any
 import pytest
 import zenoh
 
+from helpers.net import free_port, set_json
+
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 USERS = {"operator": "op-pw-1", "viewer": "view-pw-2", "g1": "g1-pw-3", "g2": "g2-pw-4"}
 SETTLE = 0.5  # s for declarations to reach the router and back
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _set(cfg: zenoh.Config, key: str, value: Any) -> None:
-    cfg.insert_json5(key, json.dumps(value))
 
 
 @pytest.fixture
@@ -44,11 +35,11 @@ def site(tmp_path: Path) -> Iterator[dict[str, Any]]:
 
     def site_client(user: str, fail_fast: bool = False) -> zenoh.Session:
         cfg = zenoh.Config.from_file(str(ZENOH_DIR / "service-site.json5"))
-        _set(cfg, "connect/endpoints", [endpoint])
+        set_json(cfg, "connect/endpoints", [endpoint])
         if fail_fast:  # the shipped config retries for ever (the router may boot later)
-            _set(cfg, "connect/timeout_ms", 0)
-            _set(cfg, "connect/exit_on_failure", True)
-        _set(cfg, "transport/auth/usrpwd", {"user": user, "password": USERS[user]})
+            set_json(cfg, "connect/timeout_ms", 0)
+            set_json(cfg, "connect/exit_on_failure", True)
+        set_json(cfg, "transport/auth/usrpwd", {"user": user, "password": USERS[user]})
         s = zenoh.open(cfg)
         opened.append(s)
         return s
@@ -56,9 +47,9 @@ def site(tmp_path: Path) -> Iterator[dict[str, Any]]:
     try:
         rcfg = zenoh.Config.from_file(str(ZENOH_DIR / "router.json5"))
         assert json.loads(rcfg.get_json("mode")) == "router"
-        _set(rcfg, "listen/endpoints", [endpoint])
-        _set(rcfg, "connect/endpoints", [])  # no other site in this test
-        _set(rcfg, "transport/auth/usrpwd/dictionary_file", str(users))
+        set_json(rcfg, "listen/endpoints", [endpoint])
+        set_json(rcfg, "connect/endpoints", [])  # no other site in this test
+        set_json(rcfg, "transport/auth/usrpwd/dictionary_file", str(users))
         opened.append(zenoh.open(rcfg))
 
         gimbals: dict[str, dict[str, Any]] = {}

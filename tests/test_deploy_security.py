@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
 import threading
 import time
@@ -24,28 +23,20 @@ from typing import Any
 import pytest
 import zenoh
 
+from helpers.net import free_port, set_json
+
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 USERS = {"operator": "op-secret-1", "viewer": "view-secret-2"}
 SETTLE = 0.3  # s for declarations to propagate before the first put
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _set(cfg: zenoh.Config, key: str, value: Any) -> None:
-    cfg.insert_json5(key, json.dumps(value))
-
-
 def client_config(endpoint: str, **settings: Any) -> zenoh.Config:
     cfg = zenoh.Config()
-    _set(cfg, "mode", "client")
-    _set(cfg, "connect/endpoints", [endpoint])
-    _set(cfg, "scouting/multicast/enabled", False)
+    set_json(cfg, "mode", "client")
+    set_json(cfg, "connect/endpoints", [endpoint])
+    set_json(cfg, "scouting/multicast/enabled", False)
     for key, value in settings.items():
-        _set(cfg, key.replace("__", "/"), value)
+        set_json(cfg, key.replace("__", "/"), value)
     return cfg
 
 
@@ -83,9 +74,9 @@ class Service:
 
 def open_service(config_name: str, endpoint: str, **settings: Any) -> Service:
     cfg = zenoh.Config.from_file(str(ZENOH_DIR / config_name))
-    _set(cfg, "listen/endpoints", [endpoint])
+    set_json(cfg, "listen/endpoints", [endpoint])
     for key, value in settings.items():
-        _set(cfg, key.replace("__", "/"), value)
+        set_json(cfg, key.replace("__", "/"), value)
     svc = Service(zenoh.open(cfg))
     svc.declare()
     return svc

@@ -3,10 +3,7 @@ udp_multicast inside a private network namespace (``unshare -rn``: loopback only
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -15,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from protocol.bus import in_private_netns
+
+from helpers.netns import LO_MULTICAST, needs_msgpack, needs_unshare, run_in_netns
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "drive_emulator.cli"]
@@ -60,15 +59,6 @@ def test_scenario_errors_name_the_key(tmp_path: Path) -> None:
 def test_udp_multicast_refused_in_the_host_namespace() -> None:
     r = _run(["-i", "udp_multicast", "--duration", "0.1"])
     assert r.returncode == 2 and "private network namespace" in r.stderr
-
-
-def _unshare_works() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    try:
-        return subprocess.run(["unshare", "-rn", "true"], timeout=10).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
 
 
 MASTER = textwrap.dedent("""
@@ -125,17 +115,14 @@ MASTER = textwrap.dedent("""
 """)
 
 
-@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
-@pytest.mark.skipif(importlib.util.find_spec("msgpack") is None,
-                    reason="python-can's udp_multicast needs msgpack (python-can[multicast])")
+@needs_unshare
+@needs_msgpack
 def test_two_processes_on_udp_multicast_in_a_private_namespace(tmp_path: Path) -> None:
     master = tmp_path / "master.py"
     master.write_text(MASTER)
     script = textwrap.dedent(f"""
         set -e
-        ip link set lo up
-        ip link set lo multicast on
-        ip route add 224.0.0.0/4 dev lo
+        {LO_MULTICAST}
         {sys.executable} -m drive_emulator.cli -i udp_multicast --period 0.01 --duration 30 \\
             > {tmp_path}/emu.out 2>&1 &
         EMU=$!
@@ -143,8 +130,7 @@ def test_two_processes_on_udp_multicast_in_a_private_namespace(tmp_path: Path) -
         kill -TERM $EMU
         wait $EMU
     """)
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", script], capture_output=True, text=True,
-                       timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    r = run_in_netns(script, timeout=120)
     emu_out = (tmp_path / "emu.out").read_text()
     assert r.returncode == 0, r.stderr + emu_out
     result = json.loads((tmp_path / "master.out").read_text())

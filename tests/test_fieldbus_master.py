@@ -4,7 +4,6 @@ real time against a serving emulator. (The master never imports drive_emulator; 
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 
 import can
 import pytest
@@ -16,29 +15,23 @@ from gimbal_rt.model import Plant
 from protocol.bus import BusConfig
 from protocol.cia402 import State
 
-_buses: list[can.BusABC] = []
+from helpers.bus import virtual_bus
 
-
-@pytest.fixture(autouse=True)
-def _close_buses() -> Iterator[None]:
-    yield
-    while _buses:
-        _buses.pop().shutdown()
+pytestmark = pytest.mark.usefixtures("close_virtual_buses")
 
 
 def _lockstep(channel: str, cfg: EmulatorConfig | None = None,
               mcfg: MasterConfig | None = None) -> tuple[Cia402Master, DriveEmulator, list[str]]:
     """Master and embedded emulator on one virtual channel, one thread: the master's waits
     run the emulator (``pump``)."""
-    _buses.append(can.Bus(interface="virtual", channel=channel))
-    emu = DriveEmulator(_buses[-1], cfg)
+    emu = DriveEmulator(virtual_bus(channel), cfg)
     printed: list[str] = []
-    _buses.append(can.Bus(interface="virtual", channel=channel))
+    bus = virtual_bus(channel)
 
     def pump() -> None:
         emu.poll()
         emu.lockstep_tick()  # heartbeats on the SYNC clock
-    master = Cia402Master(mcfg, bus=_buses[-1], pump=pump, report=printed.append)
+    master = Cia402Master(mcfg, bus=bus, pump=pump, report=printed.append)
     return master, emu, printed
 
 

@@ -14,17 +14,9 @@ from gimbal_rt.cli import main
 from gimbal_rt.log.simlog import run_scenario_logged
 from gimbal_rt.sim.scenario import load_scenario
 
-SCENARIO = """
-name = "export-test"
-duration = 0.2
-[initial]
-q = [0.0, 0.0, 0.0]
-[controller]
-mode = "lpv"
-[[setpoint]]
-at = 0.0
-q = [0.1, 0.0, 0.0]
-"""
+from helpers.logs import short_scenario
+
+SCENARIO = short_scenario("export-test", 0.2, "lpv", setpoint=(0.0, (0.1, 0.0, 0.0)))
 
 
 @pytest.fixture(scope="module")

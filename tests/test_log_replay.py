@@ -3,36 +3,20 @@ field on a log with one measured input changed; --gains/--out what-if."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from gimbal_rt.cli import main
 from gimbal_rt.log.simlog import run_scenario_logged
 from gimbal_rt.sim.scenario import load_scenario
 
-SCENARIO = """
-name = "replay-test"
-duration = 1.0
-seed = 5
-[initial]
-q = [0.0, 0.0, 0.0]
-[controller]
-mode = "lpv-ftc"
-[[goal]]
-at = 0.0
-target = [1.0, 1.0, 0.0]
-arrive = 0.8
-[[fault]]
-axis = 2
-sensor = "velocity"
-start = 0.3
-end = 0.7
-offset = 0.1
-"""
+from helpers.logs import copy_log, copy_log_with_change, short_scenario
+
+SCENARIO = short_scenario("replay-test", 1.0, "lpv-ftc", seed=5, goal=((1.0, 1.0, 0.0), 0.8),
+                          fault={"axis": 2, "sensor": "velocity", "start": 0.3, "end": 0.7,
+                                 "offset": 0.1})
 
 
 @pytest.fixture(scope="module")
@@ -54,35 +38,10 @@ def test_replay_verify_passes_on_sim_logs(logs: dict[str, Path], which: str,
     assert "1000 cycles identical" in capsys.readouterr().out
 
 
-def _copy_with_change(src: Path, dst: Path, k: int, field: str = "q_meas") -> None:
-    """dst = src with ``field``[1] of cycle k moved by 1e-9 rad (mcap reader + writer, json)."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        w = Writer(g)
-        w.start()
-        sids = {sid: w.register_schema(s.name, s.encoding, s.data)
-                for sid, s in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for cid, c in summary.channels.items()}
-        for md in reader.iter_metadata():
-            w.add_metadata(md.name, md.metadata)
-        for _s, c, m in reader.iter_messages():
-            data = m.data
-            if c.topic == "/gimbal/cycle":
-                obj = json.loads(data)
-                if obj["cycle"] == k:
-                    obj[field][1] += 1e-9
-                    data = json.dumps(obj).encode()
-            w.add_message(cids[c.id], m.log_time, data, m.publish_time)
-        w.finish()
-
-
 def test_replay_verify_fails_naming_the_cycle_of_a_changed_input(
         logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "bad.mcap"
-    _copy_with_change(logs["busless"], bad, 537)
+    copy_log_with_change(logs["busless"], bad, 537)  # q_meas[1]
     assert main(["replay", str(bad), "--verify"]) == 1
     err = capsys.readouterr().err
     assert "DIFFERS at cycle 537:" in err, err
@@ -113,18 +72,8 @@ def test_replay_refuses_bad_input_with_one_line(tmp_path: Path,
     assert len(err) == 2 and "x.mcap" in err[0] and "missing.mcap: no such file" in err[1]
 
 
-DRIVE_PID = """
-name = "replay-drive-pid"
-duration = 0.6
-seed = 3
-[initial]
-q = [0.0, 0.0, 0.0]
-[controller]
-mode = "drive-pid"
-[[setpoint]]
-at = 0.1
-q = [0.2, -0.1, 0.3]
-"""
+DRIVE_PID = short_scenario("replay-drive-pid", 0.6, "drive-pid", seed=3,
+                           setpoint=(0.1, (0.2, -0.1, 0.3)))
 
 
 @pytest.mark.parametrize("bus", [False, True], ids=["busless", "embedded"])
@@ -139,7 +88,7 @@ def test_replay_of_a_position_mode_log_compares_the_targets(
     assert main(["replay", str(log), "--verify"]) == 0, capsys.readouterr().err
     assert "600 cycles identical" in capsys.readouterr().out
     bad = tmp_path / "bad.mcap"
-    _copy_with_change(log, bad, 321, field="q_ref")
+    copy_log_with_change(log, bad, 321, field="q_ref")  # q_ref[1]
     assert main(["replay", str(bad), "--verify"]) == 1
     err = capsys.readouterr().err
     assert "DIFFERS at cycle 321: q_ref[1]" in err, err
@@ -152,25 +101,9 @@ def test_replay_stops_before_a_quick_stop_of_the_loops_own_timing(
     from gimbal_rt.log.channels import encode_event
 
     src, dst = logs["busless"], tmp_path / "stopped.mcap"
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        w = Writer(g)
-        w.start()
-        sids = {sid: w.register_schema(s.name, s.encoding, s.data)
-                for sid, s in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for cid, c in summary.channels.items()}
-        ev = next(cid for cid, c in summary.channels.items() if c.topic == "/gimbal/events")
-        for md in reader.iter_metadata():
-            w.add_metadata(md.name, md.metadata)
-        for _s, c, m in reader.iter_messages():
-            w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
-        cause = "loop: 3 deadline misses in a row"
-        w.add_message(cids[ev], 600_000_000, encode_event(600, 0.6, "quick_stop",
-                                                          {"cause": cause}), 600_000_000)
-        w.finish()
+    cause = "loop: 3 deadline misses in a row"
+    copy_log(src, dst, extra=[("/gimbal/events", 600_000_000,
+                               encode_event(600, 0.6, "quick_stop", {"cause": cause}))])
     assert main(["replay", str(dst), "--verify"]) == 0, capsys.readouterr().err
     out = capsys.readouterr().out
     assert "600 cycles identical" in out and "up to cycle 599 only" in out, out

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -34,17 +33,14 @@ from typing import Any
 
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from gimbal_rt.cli import main
 
+from helpers.logs import copy_log_with_change
+from helpers.net import free_port, query, zenoh_client
+from helpers.procs import LineReader
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _listening(port: int) -> list[str]:
@@ -116,36 +112,7 @@ def child(work: Path, zport: int) -> int:
 
 
 # ------------------------------------------------------------------ the test's side
-def _client(port: int) -> Any:
-    import zenoh
-
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
-
-
-def _query(session: Any, key: str, payload: str) -> Any:
-    for reply in session.get(key, payload=payload, timeout=5.0):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
-        return {"zenoh_error": reply.err.payload.to_bytes().decode(errors="replace")}
-    return None
-
-
-class _Lines:
-    def __init__(self, p: subprocess.Popen[str]) -> None:
-        self.p = p
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip("\n"))
-
+class _Lines(LineReader):
     def wait_for(self, prefix: str, timeout: float) -> str | None:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
@@ -156,14 +123,11 @@ class _Lines:
             time.sleep(0.02)
         return None
 
-    def join(self) -> None:
-        self._t.join(10)
-
 
 @pytest.fixture(scope="module")
 def service_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("replay-run")
-    zport = _free_port()
+    zport = free_port()
     p = subprocess.Popen([sys.executable, __file__, str(work), str(zport)], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -179,17 +143,17 @@ def service_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         fport = int(fox.split("ws://127.0.0.1:")[1].split()[0])
         res["foxglove_port"] = fport
         res["listening_while_up"] = _listening(fport)
-        session = _client(zport)
+        session = zenoh_client(zport)
         key = "gimbal/rp/command"
-        res["first"] = _query(session, key, json.dumps(
+        res["first"] = query(session, key, json.dumps(
             {"target": [1.0, 1.0, 0.5], "arrive": 1.5, "id": "first"}))
         time.sleep(0.3)
-        res["nan"] = _query(session, key, '{"target": [NaN, 1.0, 0.5], "arrive": 1.0}')
+        res["nan"] = query(session, key, '{"target": [NaN, 1.0, 0.5], "arrive": 1.0}')
         time.sleep(0.3)
-        res["second"] = _query(session, key, json.dumps(
+        res["second"] = query(session, key, json.dumps(
             {"target": [1.0, -1.0, 0.3], "arrive": 1.0, "tilt": 0.1}))
         time.sleep(0.6)
-        res["stop"] = _query(session, key, json.dumps({"command": "stop"}))
+        res["stop"] = query(session, key, json.dumps({"command": "stop"}))
         time.sleep(0.5)
     finally:
         if session is not None:
@@ -231,31 +195,6 @@ def test_replay_verify_passes_on_the_log_of_run(service_run: dict[str, Any],
     assert n >= 1500, out  # 1.7 s of goals and commands at 1 kHz, at the least
 
 
-def _copy_with_change(src: Path, dst: Path, k: int) -> None:
-    """dst = src with q_meas[2] of cycle k moved by 1e-9 rad (mcap's reader and writer, json)."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        w = Writer(g)
-        w.start()
-        sids = {sid: w.register_schema(s.name, s.encoding, s.data)
-                for sid, s in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for cid, c in summary.channels.items()}
-        for md in reader.iter_metadata():
-            w.add_metadata(md.name, md.metadata)
-        for _s, c, m in reader.iter_messages():
-            data = m.data
-            if c.topic == "/gimbal/cycle":
-                obj = json.loads(data)
-                if obj["cycle"] == k:
-                    obj["q_meas"][2] += 1e-9
-                    data = json.dumps(obj).encode()
-            w.add_message(cids[c.id], m.log_time, data, m.publish_time)
-        w.finish()
-
-
 def _goal_cycle(log: Path, goal_id: str) -> int:
     with open(log, "rb") as f:
         for _s, _c, m in make_reader(f).iter_messages(topics=["/gimbal/goal"]):
@@ -294,7 +233,7 @@ def test_replay_verify_names_the_cycle_of_a_changed_input(
     while k in stale:
         k += 1
     bad = tmp_path / "bad.mcap"
-    _copy_with_change(log, bad, k)
+    copy_log_with_change(log, bad, k, index=2)  # q_meas[2]
     assert main(["replay", str(bad), "--verify"]) == 1
     err = capsys.readouterr().err
     assert f"DIFFERS at cycle {k}:" in err, err

@@ -15,24 +15,11 @@ import pytest
 
 from gimbal_rt.cli import main
 
-SCENARIO = """
-name = "report-test"
-duration = 1.0
-[initial]
-q = [0.0, 0.0, 0.0]
-[controller]
-mode = "lpv-ftc"
-[[goal]]
-at = 0.0
-target = [1.0, 1.0, 0.3]
-arrive = 0.8
-[[fault]]
-axis = 1
-sensor = "position"
-start = 0.3
-end = 0.8
-gain = 0.7
-"""
+from helpers.logs import short_scenario
+
+SCENARIO = short_scenario("report-test", 1.0, "lpv-ftc", goal=((1.0, 1.0, 0.3), 0.8),
+                          fault={"axis": 1, "sensor": "position", "start": 0.3, "end": 0.8,
+                                 "gain": 0.7})
 
 CHROMIUM = "/usr/bin/chromium"
 

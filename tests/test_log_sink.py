@@ -22,25 +22,12 @@ from gimbal_rt.model import forward_kinematics
 from gimbal_rt.model.kinematics import R_WORLD_0
 from gimbal_rt.sim.scenario import load_scenario
 
-SCENARIO = """
-name = "log-test"
-duration = 1.2
-seed = 3
-[initial]
-q = [0.1, -0.2, 0.05]
-[controller]
-mode = "lpv-ftc"
-[[goal]]
-at = 0.0
-target = [1.0, 1.0, 0.5]
-arrive = 1.0
-[[fault]]
-axis = 1
-sensor = "position"
-start = 0.4
-end = 0.9
-gain = 0.8
-"""
+from helpers.logs import short_scenario
+
+SCENARIO = short_scenario("log-test", 1.2, "lpv-ftc", seed=3, q0=(0.1, -0.2, 0.05),
+                          goal=((1.0, 1.0, 0.5), 1.0),
+                          fault={"axis": 1, "sensor": "position", "start": 0.4, "end": 0.9,
+                                 "gain": 0.8})
 
 
 def _scenario(tmp: Path) -> Path:

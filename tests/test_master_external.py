@@ -5,16 +5,13 @@ it is one line on stderr, exit code 2."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
-import shutil
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
-import pytest
+from helpers.netns import LO_MULTICAST, needs_msgpack, needs_unshare, run_in_netns
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -48,23 +45,13 @@ gain = 0.8
 WALL = {"realtime_factor", "fieldbus", "wall_s", "timing"}
 
 
-def _unshare_works() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    try:
-        return subprocess.run(["unshare", "-rn", "true"], timeout=10).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
-
-
 def _sim(args: list[str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "gimbal_rt.cli", "sim", *args],
                           capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
-@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
-@pytest.mark.skipif(importlib.util.find_spec("msgpack") is None,
-                    reason="python-can's udp_multicast needs msgpack (python-can[multicast])")
+@needs_unshare
+@needs_msgpack
 def test_external_drives_give_the_embedded_summary(tmp_path: Path) -> None:
     scenario = tmp_path / "s.toml"
     scenario.write_text(SCENARIO)
@@ -73,9 +60,7 @@ def test_external_drives_give_the_embedded_summary(tmp_path: Path) -> None:
     py = sys.executable
     script = textwrap.dedent(f"""
         set -e
-        ip link set lo up
-        ip link set lo multicast on
-        ip route add 224.0.0.0/4 dev lo
+        {LO_MULTICAST}
         {py} -m drive_emulator.cli -i udp_multicast --scenario {scenario} --duration 100 \\
             > {tmp_path}/emu.out 2>&1 &
         EMU=$!
@@ -88,8 +73,7 @@ def test_external_drives_give_the_embedded_summary(tmp_path: Path) -> None:
         wait $EMU || true
         exit $rc
     """)
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", script], capture_output=True, text=True,
-                       timeout=180, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    r = run_in_netns(script, timeout=180)
     sim_out = (tmp_path / "sim.out").read_text()
     emu_out = (tmp_path / "emu.out").read_text()
     assert r.returncode == 0, r.stderr + sim_out + emu_out
@@ -105,17 +89,14 @@ def test_external_drives_give_the_embedded_summary(tmp_path: Path) -> None:
     assert "TPDO3 x3" in sim_out  # the emulated drives' truth channel was mapped
 
 
-@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
-@pytest.mark.skipif(importlib.util.find_spec("msgpack") is None,
-                    reason="python-can's udp_multicast needs msgpack (python-can[multicast])")
+@needs_unshare
+@needs_msgpack
 def test_external_without_drives_is_one_line_and_exit_2(tmp_path: Path) -> None:
     scenario = tmp_path / "s.toml"
     scenario.write_text(SCENARIO)
-    script = ("ip link set lo up; ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo; "
-              f"exec {sys.executable} -m gimbal_rt.cli sim {scenario} --bus external "
-              "-i udp_multicast")
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", script], capture_output=True, text=True,
-                       timeout=60, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    script = (f"{LO_MULTICAST}; exec {sys.executable} -m gimbal_rt.cli sim {scenario} "
+              "--bus external -i udp_multicast")
+    r = run_in_netns(script, timeout=60)
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr

@@ -7,9 +7,7 @@ clock through ``lockstep_tick``)."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
-import can
 import pytest
 
 from drive_emulator.cascade import SETTLING_TIME
@@ -20,26 +18,19 @@ from gimbal_rt.model import Plant
 from protocol.cia301 import NmtState
 from protocol.cia402 import Mode, State
 
-_buses: list[can.BusABC] = []
+from helpers.bus import virtual_bus
 
-
-@pytest.fixture(autouse=True)
-def _close_buses() -> Iterator[None]:
-    yield
-    while _buses:
-        _buses.pop().shutdown()
+pytestmark = pytest.mark.usefixtures("close_virtual_buses")
 
 
 def _rig(channel: str, cfg: EmulatorConfig | None = None, mcfg: MasterConfig | None = None
          ) -> tuple[Cia402Master, DriveEmulator]:
-    _buses.append(can.Bus(interface="virtual", channel=channel))
-    emu = DriveEmulator(_buses[-1], cfg)
+    emu = DriveEmulator(virtual_bus(channel), cfg)
 
     def pump() -> None:
         emu.poll()
         emu.lockstep_tick()
-    _buses.append(can.Bus(interface="virtual", channel=channel))
-    master = Cia402Master(mcfg, bus=_buses[-1], pump=pump, report=None)
+    master = Cia402Master(mcfg, bus=virtual_bus(channel), pump=pump, report=None)
     master.start()
     return master, emu
 
@@ -82,14 +73,12 @@ def test_heartbeat_lost_after_three_producer_times() -> None:
 def test_start_without_enable_then_enable_walks_in_the_cycles() -> None:
     """start(enable=False): drives up and disabled (no SYNC needed meanwhile); enable() walks
     them to OPERATION ENABLED with the following cycles' sync / send_torques."""
-    _buses.append(can.Bus(interface="virtual", channel="h-boot"))
-    emu = DriveEmulator(_buses[-1])
+    emu = DriveEmulator(virtual_bus("h-boot"))
 
     def pump() -> None:
         emu.poll()
         emu.lockstep_tick()
-    _buses.append(can.Bus(interface="virtual", channel="h-boot"))
-    master = Cia402Master(bus=_buses[-1], pump=pump, report=None)
+    master = Cia402Master(bus=virtual_bus("h-boot"), pump=pump, report=None)
     master.start(enable=False)
     assert not master.enabled and master.health() is None
     _cycle(master, 5)

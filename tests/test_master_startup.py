@@ -6,9 +6,7 @@ master's pump, and in real time against a serving emulator for the timeouts)."""
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 
-import can
 import pytest
 
 from drive_emulator.emulator import DriveEmulator, EmulatorConfig
@@ -17,29 +15,19 @@ from protocol.bus import BusConfig
 from protocol.cia301 import NmtState
 from protocol.cia402 import State
 
-_buses: list[can.BusABC] = []
+from helpers.bus import virtual_bus
 
-
-@pytest.fixture(autouse=True)
-def _close_buses() -> Iterator[None]:
-    yield
-    while _buses:
-        _buses.pop().shutdown()
-
-
-def _bus(channel: str) -> can.BusABC:
-    _buses.append(can.Bus(interface="virtual", channel=channel))
-    return _buses[-1]
+pytestmark = pytest.mark.usefixtures("close_virtual_buses")
 
 
 def _rig(channel: str, *configs: EmulatorConfig, mcfg: MasterConfig | None = None
          ) -> tuple[Cia402Master, list[DriveEmulator]]:
-    emus = [DriveEmulator(_bus(channel), c) for c in configs]
+    emus = [DriveEmulator(virtual_bus(channel), c) for c in configs]
 
     def pump() -> None:
         for e in emus:
             e.poll()
-    return Cia402Master(mcfg, bus=_bus(channel), pump=pump, report=None), emus
+    return Cia402Master(mcfg, bus=virtual_bus(channel), pump=pump, report=None), emus
 
 
 def _all_disabled(emus: list[DriveEmulator]) -> bool:
@@ -57,7 +45,7 @@ def test_missing_node_is_named_and_nothing_is_enabled() -> None:
 
 
 def test_missing_node_in_real_time_times_out() -> None:
-    emu = DriveEmulator(_bus("st-missing-rt"), EmulatorConfig(nodes=(1, 3)))
+    emu = DriveEmulator(virtual_bus("st-missing-rt"), EmulatorConfig(nodes=(1, 3)))
     stop = threading.Event()
     thread = threading.Thread(target=emu.serve, args=(stop,), daemon=True)
     thread.start()
@@ -87,8 +75,8 @@ def test_two_devices_with_one_node_id() -> None:
 def test_two_sdo_answers_to_one_request() -> None:
     # a second node 2 appears after the boot-ups (powered later): its SDO answers give it away
     channel = "st-dup-sdo"
-    emus = [DriveEmulator(_bus(channel))]
-    late = DriveEmulator(_bus(channel), EmulatorConfig(nodes=(2,)))
+    emus = [DriveEmulator(virtual_bus(channel))]
+    late = DriveEmulator(virtual_bus(channel), EmulatorConfig(nodes=(2,)))
     booted = {"done": False}
 
     def pump() -> None:
@@ -100,7 +88,7 @@ def test_two_sdo_answers_to_one_request() -> None:
                 pass
             booted["done"] = True
             late.nodes[2].nmt = NmtState.PRE_OPERATIONAL
-    master = Cia402Master(bus=_bus(channel), pump=pump, report=None)
+    master = Cia402Master(bus=virtual_bus(channel), pump=pump, report=None)
     with pytest.raises(MasterError) as exc:
         master.start()
     assert str(exc.value) == ("node 2, identify, 0x1000:00 Device type: 2 SDO answers to one "
@@ -132,14 +120,14 @@ def test_sdo_abort_with_its_text() -> None:
 def test_failure_during_the_walk_leaves_every_drive_disabled() -> None:
     # node 2 faults (over-temperature) whenever it reaches OPERATION ENABLED: the walk times out
     channel = "st-walk"
-    emu = DriveEmulator(_bus(channel))
+    emu = DriveEmulator(virtual_bus(channel))
 
     def pump() -> None:
         emu.poll()
         node = emu.nodes[2]
         if node.nmt == NmtState.OPERATIONAL and node.state is State.OPERATION_ENABLED:
             node.fault(0x4310)
-    master = Cia402Master(MasterConfig(enable_timeout=0.2), bus=_bus(channel), pump=pump,
+    master = Cia402Master(MasterConfig(enable_timeout=0.2), bus=virtual_bus(channel), pump=pump,
                           report=None)
     with pytest.raises(MasterError) as exc:
         master.start()
@@ -151,7 +139,7 @@ def test_failure_during_the_walk_leaves_every_drive_disabled() -> None:
 
 def test_sdo_timeout_in_real_time_names_the_object() -> None:
     # node 1 boots but its SDO server never answers (a drive whose SDO channel is dead)
-    emu = DriveEmulator(_bus("st-sdo-rt"))
+    emu = DriveEmulator(virtual_bus("st-sdo-rt"))
     emu.nodes[1].on_sdo = lambda data: None  # type: ignore[method-assign]
     stop = threading.Event()
     thread = threading.Thread(target=emu.serve, args=(stop,), daemon=True)

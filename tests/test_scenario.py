@@ -5,8 +5,6 @@ file says about the drives, and bad input gets a clear error naming the key."""
 from __future__ import annotations
 
 import math
-import signal
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -64,15 +62,6 @@ def rich(tmp_path: Path) -> Path:
     path = tmp_path / "rich.toml"
     path.write_text(RICH)
     return path
-
-
-@pytest.fixture
-def keep_signals() -> Iterator[None]:
-    """drive-emulator's main installs SIGINT/SIGTERM handlers; give pytest its own back."""
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in old.items():
-        signal.signal(s, h)
 
 
 def test_every_shipped_file_is_tested() -> None:

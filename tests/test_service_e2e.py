@@ -20,23 +20,21 @@ Inside ``unshare -rn`` SCHED_FIFO is refused: the service warns once and goes on
 from __future__ import annotations
 
 import collections
-import importlib.util
 import json
 import math
-import os
 import re
-import shutil
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import pytest
+from helpers.net import query, zenoh_client
+from helpers.netns import needs_msgpack, needs_unshare, run_driver_in_netns
+from helpers.procs import Proc
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = (1.0, 1.0, 0.5)  # m, world frame (Table 4.1)
@@ -72,63 +70,6 @@ def angle_deg(a: list[float], b: tuple[float, ...]) -> float:
 
 
 # ------------------------------------------------------------------ the driver (in the netns)
-class Proc:
-    """A child process whose output lines are collected (and waited for) by a thread."""
-
-    def __init__(self, name: str, args: list[str], log: Path) -> None:
-        self.name = name
-        self.lines: list[tuple[float, str]] = []
-        self._log = log.open("a")
-        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True, cwd=ROOT, bufsize=1)
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self) -> None:
-        assert self.p.stdout is not None
-        for line in self.p.stdout:
-            self.lines.append((time.monotonic(), line.rstrip("\n")))
-            self._log.write(f"[{self.name}] {line}")
-            self._log.flush()
-
-    def wait_line(self, words: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(words in s for _, s in self.lines):
-                return True
-            if self.p.poll() is not None:
-                time.sleep(0.1)
-                return any(words in s for _, s in self.lines)
-            time.sleep(0.02)
-        return False
-
-    def stop(self) -> None:
-        if self.p.poll() is None:
-            self.p.kill()
-            self.p.wait(10)
-        self._t.join(5)
-
-
-def _client(port: int) -> Any:
-    import zenoh
-
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
-
-
-def _query(session: Any, key: str, payload: Any = None, timeout: float = 5.0) -> Any:
-    body = None if payload is None else (payload if isinstance(payload, str | bytes)
-                                         else json.dumps(payload))
-    for reply in session.get(key, payload=body, timeout=timeout):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
-        return {"zenoh_error": reply.err.payload.to_bytes().decode(errors="replace")}
-    return None
-
-
 def _until(pred: Any, timeout: float, step: float = 0.02) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -186,7 +127,7 @@ def driver(out: Path) -> None:
         step("ready", ok=svc.wait_line("ready:", 30))
         if not res["ready"]["ok"]:
             return
-        session = _client(port)
+        session = zenoh_client(port)
         states: list[dict[str, Any]] = []
         events: list[dict[str, Any]] = []
         subs = [session.declare_subscriber(
@@ -196,8 +137,8 @@ def driver(out: Path) -> None:
         step("state_flows", ok=_until(lambda: len(states) >= 3, 5))
 
         # ---- a goal, and the pose it reaches
-        reply = _query(session, "gimbal/e2e/command",
-                       {"target": list(TARGET), "arrive": ARRIVE, "id": "first"})
+        reply = query(session, "gimbal/e2e/command",
+                      {"target": list(TARGET), "arrive": ARRIVE, "id": "first"})
         t_arrive = reply.get("t_arrive") if isinstance(reply, dict) else None
         ok = isinstance(t_arrive, int | float) and _until(
             lambda: states[-1]["t"] >= t_arrive + 0.5, ARRIVE + 10)
@@ -207,8 +148,8 @@ def driver(out: Path) -> None:
              if ok and None not in last.get("q", [None]) else None)
 
         # ---- a NaN goal
-        step("nan_goal", reply=_query(session, "gimbal/e2e/command",
-                                      '{"target": [NaN, 1.0, 0.5], "arrive": 1.0}'))
+        step("nan_goal", reply=query(session, "gimbal/e2e/command",
+                                     '{"target": [NaN, 1.0, 0.5], "arrive": 1.0}'))
 
         # ---- the drives vanish
         t_before = states[-1]["t"]
@@ -230,7 +171,7 @@ def driver(out: Path) -> None:
             k_silent = max(starts) if starts else qs["k"]
         _until(lambda: any(e["kind"] == "state" and e.get("to") == "fault" for e in events), 10)
         step("killed", quick_stop=qs, got=got, t_last_state=t_before, k_silent=k_silent,
-             status=_query(session, "gimbal/e2e/status"))
+             status=query(session, "gimbal/e2e/status"))
 
         # ---- the drives come back; enable; goals again
         emu2 = Proc("emu2", emu_args, log)
@@ -241,15 +182,15 @@ def driver(out: Path) -> None:
         attempts: list[Any] = []
         held = False
         for _ in range(3):
-            enable = _query(session, "gimbal/e2e/command", {"command": "enable"})
-            held = _until(lambda: (_query(session, "gimbal/e2e/status") or {}).get("state")
+            enable = query(session, "gimbal/e2e/command", {"command": "enable"})
+            held = _until(lambda: (query(session, "gimbal/e2e/status") or {}).get("state")
                           == "holding", 5, 0.2)
             attempts.append({"enable": enable, "held": held,
-                             "faults": (_query(session, "gimbal/e2e/status") or {}).get("faults")})
+                             "faults": (query(session, "gimbal/e2e/status") or {}).get("faults")})
             if held:
                 break
-        again = _query(session, "gimbal/e2e/command",
-                       {"target": [1.0, -1.0, 0.3], "arrive": 1.0, "id": "again"})
+        again = query(session, "gimbal/e2e/command",
+                      {"target": [1.0, -1.0, 0.3], "arrive": 1.0, "id": "again"})
         step("restarted", enable=enable, held=held, goal=again, attempts=attempts)
 
         # ---- SIGTERM
@@ -265,7 +206,7 @@ def driver(out: Path) -> None:
             code = None
         step("sigterm", code=code, seconds=time.monotonic() - t0)
         time.sleep(0.2)
-        res["service_output"] = [s for _, s in svc.lines]
+        res["service_output"] = list(svc.lines)
         res["logs"] = {p.name: p.stat().st_size for p in (work / "logs").glob("*.mcap")}
         res["event_kinds"] = dict(collections.Counter(e["kind"] for e in events))
     finally:
@@ -277,26 +218,11 @@ def driver(out: Path) -> None:
 
 
 # ------------------------------------------------------------------ the test
-def _unshare_works() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    try:
-        return subprocess.run(["unshare", "-rn", "true"], timeout=10).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
-
-
-@pytest.mark.skipif(not _unshare_works(), reason="unshare -rn does not work on this machine")
-@pytest.mark.skipif(importlib.util.find_spec("msgpack") is None,
-                    reason="python-can's udp_multicast needs msgpack (python-can[multicast])")
+@needs_unshare
+@needs_msgpack
 def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
-    script = (f"set -e; ip link set lo up; ip link set lo multicast on; "
-              f"ip route add 224.0.0.0/4 dev lo; {sys.executable} {__file__} {out}")
-    r = subprocess.run(["unshare", "-rn", "sh", "-c", script], capture_output=True, text=True,
-                       timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    logs = (tmp_path / "processes.log").read_text() if (tmp_path / "processes.log").exists() \
-        else ""
+    r, logs = run_driver_in_netns(__file__, out, timeout=120)
     assert r.returncode == 0 and out.exists(), r.stderr + logs
     res = json.loads(out.read_text())
     why = json.dumps(res, indent=1)[:6000] + "\n" + logs[-4000:]
