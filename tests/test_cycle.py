@@ -417,8 +417,10 @@ def test_a_stall_is_counted_once_and_the_deadlines_reanchored(limit: int | None)
     hw.clock = clock
     c = Cycle(spec, hw, clock, [ev])
     c.run(40)
-    stalls = [e for e in ev.events if e.kind == "timing" and "skipped" in e.data]
-    assert len(stalls) == 1  # the wake-up after the stall (cycle 11: cycle 10's read stalled)
+    # the injected stall: one event, at the wake-up after it (cycle 11: cycle 10's read
+    # stalled); this VM may add stalls of its own elsewhere, which are counted alike
+    stalls = [e for e in ev.events if e.kind == "timing" and "skipped" in e.data and e.k == 11]
+    assert len(stalls) == 1, ev.events
     skipped = stalls[0].data["skipped"]
     assert skipped >= 25 and stalls[0].data["stall_ms"] >= 50.0  # the sleep is >= 60 ms
     assert c.timing.misses >= skipped

@@ -70,6 +70,8 @@ from protocol.scaling import INT32_MAX, Scaling
 __all__ = ["MasterConfig", "MasterError", "Cia402Master", "DriveFault", "FrameTap"]
 
 log = logging.getLogger(__name__)
+#: s of TPDO1s missing in a row tolerated while the drives are walked to OPERATION ENABLED
+ENABLE_GRACE_S = 0.05
 _EMCY = struct.Struct("<HB5s")
 _SDO_HEAD = struct.Struct("<BHB")
 
@@ -205,6 +207,7 @@ class Cia402Master:
         self._phase = _OFF
         self._cause: str | None = None
         self._miss_run = [0] * n
+        self._grace_end = -1  # cycle until which the first walk tolerates late TPDO1s
         self._hb_t = [0.0] * n
         self._hb_lost = [False] * n  # heartbeat lost (until the next one): state unknown
         self._hb_limit = cfg.heartbeat_factor * cfg.heartbeat_ms * 1e-3
@@ -667,6 +670,8 @@ class Cia402Master:
         self._begin_walk()
 
     def _begin_walk(self) -> None:
+        if self._grace_end < 0:  # the first walk after start-up
+            self._grace_end = self.k + math.ceil(ENABLE_GRACE_S / self.config.cycle - 1e-9)
         self._phase = _ENABLING
         self._walk_end = self.k + max(1, math.ceil(self.config.enable_timeout
                                                    / self.config.cycle - 1e-9))
@@ -760,6 +765,11 @@ class Cia402Master:
         run = self._miss_run
         limit = self.config.max_missed
         watching = self._phase != _OFF
+        # During the first walk to OPERATION ENABLED the drives carry zero torque and a cold
+        # drive process may answer its first SYNCs late: there a TPDO1 run is a cause only
+        # after ENABLE_GRACE_S (a drive that stays silent is still found within 50 ms).
+        if self._phase != _ENABLED and self.k < self._grace_end:
+            limit = max(limit, math.ceil(ENABLE_GRACE_S / self.config.cycle - 1e-9))
         hb_limit = self._hb_limit
         now = self.now() if hb_limit and watching else 0.0
         for i, ok in enumerate(fresh):

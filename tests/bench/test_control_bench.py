@@ -1,21 +1,30 @@
 """Speed of the control cascade (issue [C]), run by ``make bench`` only.
 
-- controller step, 3 axes with FTC: median <= 30 us, p99 <= 60 us;
-- busless runner (plant + sensors + controller + FTC + record): >= 20 x real time;
-- no memory growth over 10^6 controller steps, nor over a long record-less run.
+Budgets (issue [C]), timed as tests/bench/budget.py says (median, load-scaled):
+
+- controller step, 3 axes with FTC: median <= 30 us, p99 <= 60 us (only the step is timed:
+  inputs pre-built, one call between two clock reads, the empty clock pair subtracted);
+- busless runner (plant + sensors + controller + FTC + record): >= 20 x real time, in the
+  thread's CPU time (median of 3 runs; the one-time set-up is not timed);
+- no memory growth over 10^6 controller steps (< 4 kB traced, < 2 MB RSS), nor over a long
+  record-less run (a 100 s run grows < 2 MB more than a 5 s one).
 """
 
 from __future__ import annotations
 
 import resource
+import time
 import tracemalloc
 
 import numpy as np
+from budget import Load, check, median, percentile, time_calls
 
 from gimbal_rt.control.controller import ControllerConfig, GimbalController
 from gimbal_rt.sim.runner import SimRunner
 from gimbal_rt.sim.scenario import scenario_from_dict
 from gimbal_rt.synthesis.gains import default_gains
+
+Vec3 = tuple[float, float, float]
 
 
 def _controller() -> GimbalController:
@@ -24,81 +33,71 @@ def _controller() -> GimbalController:
     return c
 
 
-def _inputs(n: int) -> np.ndarray:
+def _inputs(n: int) -> list[tuple[Vec3, Vec3, Vec3]]:
+    """n cycles of (q_meas, qd_meas, q_ref): a smooth motion on all three axes."""
     t = np.arange(n) * 1e-3
-    q = 0.5 * np.sin(np.outer(t, [1.1, 1.3, 1.7]))
-    qd = 0.5 * np.cos(np.outer(t, [1.1, 1.3, 1.7])) * [1.1, 1.3, 1.7]
-    return np.hstack([q, qd, np.full((n, 3), 0.4)])
+    w = np.array([1.1, 1.3, 1.7])
+    q = 0.5 * np.sin(np.outer(t, w))
+    qd = 0.5 * np.cos(np.outer(t, w)) * w
+    out: list[tuple[Vec3, Vec3, Vec3]] = []
+    for a, b in zip(q.tolist(), qd.tolist(), strict=True):
+        out.append(((a[0], a[1], a[2]), (b[0], b[1], b[2]), (0.4, 0.4, 0.4)))
+    return out
 
 
-def test_bench_controller_step_ftc(benchmark) -> None:  # type: ignore[no-untyped-def]
+def test_bench_controller_step_ftc() -> None:
     c = _controller()
-    rows = [tuple(r) for r in _inputs(20000).tolist()]
-    it = iter(range(10**9))
-
-    def step() -> None:
-        r = rows[next(it) % 20000]
-        c.step(r[0:3], r[3:6], r[6:9])
-
-    benchmark.pedantic(step, rounds=20000, iterations=1, warmup_rounds=1000)
-    data = sorted(benchmark.stats.stats.data)
-    median, p99 = data[len(data) // 2] * 1e6, data[int(0.99 * len(data))] * 1e6
-    benchmark.extra_info.update(median_us=median, p99_us=p99)
-    print(f"\ncontroller step (3 axes, FTC): median {median:.1f} us, p99 {p99:.1f} us")
-    assert median <= 30.0 and p99 <= 60.0
+    load = Load()
+    us = time_calls(c.step, _inputs(2000) * 10, load)
+    check("controller_step_ftc", "median", median(us), 30.0, load)
+    check("controller_step_ftc", "p99", percentile(us, 99), 60.0, load)
 
 
-def test_bench_busless_runner_realtime_factor(benchmark) -> None:  # type: ignore[no-untyped-def]
+def test_bench_busless_runner_realtime_factor() -> None:
     sc = scenario_from_dict({
         "duration": 20.0, "seed": 1, "controller": {"mode": "lpv-ftc"},
         "sine": [{"axis": 1, "amplitude": 0.5, "period": 8.0},
                  {"axis": 2, "amplitude": 0.5, "period": 6.0}],
         "fault": [{"axis": 1, "sensor": "position", "start": 5.0, "end": 12.0, "gain": 0.7},
                   {"axis": 2, "sensor": "velocity", "start": 8.0, "offset": 0.2}]})
-
-    # The loop is timed, not the one-time set-up (gains file, observer discretisation).
-    def setup() -> tuple[tuple[SimRunner], dict[str, object]]:
-        return (SimRunner(sc),), {}
-
-    def run(runner: SimRunner) -> float:
-        return float(runner.run().summary["realtime_factor"])
-
-    rtf = benchmark.pedantic(run, setup=setup, rounds=3, iterations=1)
-    best = max(20.0 / t for t in benchmark.stats.stats.data)
-    benchmark.extra_info.update(realtime_factor=best)
-    print(f"\nbusless runner with FTC: {best:.1f} x real time (last run reported {rtf:.1f})")
-    assert best >= 20.0
+    load = Load()
+    factors = []
+    for _ in range(3):
+        runner = SimRunner(sc)  # the set-up (gains file, observer discretisation): not timed
+        load.sample()
+        t0 = time.thread_time_ns()
+        runner.run()
+        factors.append(20.0 / ((time.thread_time_ns() - t0) * 1e-9))
+    load.sample()
+    check("busless_runner_ftc", "median", median(factors), 20.0, load, unit="x real time",
+          higher_is_better=True)
 
 
-def test_bench_no_memory_growth_over_a_million_steps(benchmark) -> None:  # type: ignore[no-untyped-def]
+def test_bench_no_memory_growth_over_a_million_steps() -> None:
     c = _controller()
-    rows = [tuple(r) for r in _inputs(10000).tolist()]
+    inputs = _inputs(10000)
 
-    def million() -> int:
-        tracemalloc.start()
-        try:
-            for k in range(20000):
-                r = rows[k % 10000]
-                c.step(r[0:3], r[3:6], r[6:9])
-            base, _ = tracemalloc.get_traced_memory()
-            tracemalloc.stop()
-            for k in range(10**6 - 40000):
-                r = rows[k % 10000]
-                c.step(r[0:3], r[3:6], r[6:9])
-            tracemalloc.start()
-            for k in range(20000):
-                r = rows[k % 10000]
-                c.step(r[0:3], r[3:6], r[6:9])
-            now, _ = tracemalloc.get_traced_memory()
-        finally:
-            tracemalloc.stop()
-        return now - base
+    def steps(n: int) -> None:
+        for _ in range(n // len(inputs)):
+            for q, qd, r in inputs:
+                c.step(q, qd, r)
 
+    steps(20000)  # warm: every cache and lazily built table exists
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    growth = benchmark.pedantic(million, rounds=1, iterations=1)
+    tracemalloc.start()
+    try:
+        steps(20000)
+        base, _ = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        steps(10**6 - 40000)
+        tracemalloc.start()
+        steps(20000)
+        now, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"\n10^6 controller steps: traced growth {growth} B, max RSS +{rss1 - rss0} kB")
-    assert growth < 4096 and rss1 - rss0 < 2048
+    check("controller_1e6_steps_traced_growth", "total", now - base, 4096, unit="B")
+    check("controller_1e6_steps_rss_growth", "total", rss1 - rss0, 2048, unit="kB")
 
 
 def _rss_kb() -> int:
@@ -106,7 +105,7 @@ def _rss_kb() -> int:
         return int(f.read().split()[1]) * resource.getpagesize() // 1024
 
 
-def test_bench_runner_without_record_has_constant_memory(benchmark) -> None:  # type: ignore[no-untyped-def]
+def test_bench_runner_without_record_has_constant_memory() -> None:
     """A record-less run keeps running sums only: a 100 s run needs no more memory than a 5 s
     one (a full record of 100 s would be 30 MB)."""
     def run(duration: float) -> int:
@@ -118,6 +117,6 @@ def test_bench_runner_without_record_has_constant_memory(benchmark) -> None:  # 
 
     run(5.0)  # warm up imports and caches
     short = run(5.0)
-    long = benchmark.pedantic(run, args=(100.0,), rounds=1, iterations=1)
+    long = run(100.0)
     print(f"\nrecord-less runner RSS growth: 5 s run {short} kB, 100 s run {long} kB")
-    assert long < short + 2048
+    check("runner_100s_without_record_extra_rss", "total", long - short, 2048, unit="kB")

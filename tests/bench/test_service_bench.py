@@ -1,0 +1,174 @@
+"""The service loop in real time (issue [R]): `gimbal-rt run` against a `drive-emulator`
+process on udp_multicast, both in one private network namespace (``unshare -n`` as root:
+SCHED_FIFO and mlockall permitted), measured against cyclictest run right before in the same
+namespace, same priority (the service's configured one), same number of cycles.
+
+Budgets (issue [R]), the figures from the service's own ``status`` (docs/design.md "zenoh"):
+
+- main run, 60 s, loaded (a goal every 100 ms, ``state`` subscribed at 50 Hz): wake-up
+  lateness p99 <= 1.5 x cyclictest's p99; deadline misses <= cyclictest's wake-ups later than
+  500 us; compute per cycle (TPDOs in -> RPDOs out) median <= 150 us; SIGTERM -> exit 0 in 2 s;
+- a goal every 100 ms and state at 50 Hz move lateness p99 by <= 10 % against a quiet run:
+  quiet and loaded runs interleaved and repeated (fresh processes each), median of the loaded
+  p99s <= 1.1 x median of the quiet p99s + 1 us (the histograms' resolution: the spinning clock
+  keeps p99 at a few us, where 10 % is below one bin);
+- every run holds or moves the gimbal to its end (no quick stop) and takes >= 90 % of the goals;
+- ``sim --bus external`` in lockstep against a ``drive-emulator --scenario`` process: >= 3 x
+  real time.
+
+The emulated drives run under SCHED_FIFO one below the service (real drives answer a SYNC in
+hardware, not when a shared VM schedules them). Printed beside the status figures: the
+service's process CPU per cycle (/proc: the clock's spin and the bus wait included).
+The session (rt_service.py) runs once per module; each budget is its own test.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from budget import check
+from rt import ensure_cyclictest, in_netns
+
+ROOT = Path(__file__).resolve().parents[2]
+SESSION = Path(__file__).resolve().with_name("rt_service.py")
+MAIN_S = 60.0
+PAIR_S = 15.0
+PAIRS = 2
+SCENARIO = "scenarios/table-4-2.toml"
+
+
+def _priority() -> int:
+    """The SCHED_FIFO priority the shipped configuration gives the cycle (cyclictest's too)."""
+    with open(ROOT / "deploy" / "gimbal-rt.toml", "rb") as f:
+        return int(tomllib.load(f).get("realtime", {}).get("priority", 80))
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    ensure_cyclictest()
+    plan = {"main_s": MAIN_S, "pair_s": PAIR_S, "pairs": PAIRS, "priority": _priority(),
+            "scenario": SCENARIO}
+    path = tmp_path_factory.mktemp("service-bench") / "plan.json"
+    path.write_text(json.dumps(plan))
+    r = subprocess.run(in_netns([sys.executable, str(SESSION), str(path)]), cwd=ROOT,
+                       capture_output=True, text=True,
+                       timeout=300 + MAIN_S + 2 * PAIRS * PAIR_S + 10 * (1 + 2 * PAIRS))
+    lines = r.stdout.strip().splitlines()
+    if r.returncode != 0 or not lines:
+        pytest.fail(f"service bench session failed (exit {r.returncode}): "
+                    + " | ".join(r.stderr.strip().splitlines()[-5:]))
+    res: dict[str, Any] = json.loads(lines[-1])
+    _print(res)
+    yield res
+
+
+def _timing(run: dict[str, Any]) -> dict[str, Any]:
+    """The status timing of a run whose loop worked to its end (else the test fails: a loop
+    after a quick stop computes nothing, and its figures would flatter it)."""
+    if "error" in run:
+        pytest.fail(f"service run {run['tag']}: {run['error']}")
+    st = run["status"]
+    if st.get("state") not in ("holding", "moving"):
+        pytest.fail(f"service run {run['tag']}: the loop stopped (state {st.get('state')}, "
+                    f"faults {st.get('faults')}): its figures are not a working loop's "
+                    f"(printed above)")
+    t: dict[str, Any] = st["timing"]
+    return t
+
+
+def _print(res: dict[str, Any]) -> None:
+    c = res["cyclictest"]
+    print(f"\n{'':<14}{'cycles':>8}{'p50 us':>9}{'p99 us':>9}{'max us':>10}{'misses':>8}")
+    print(f"{'cyclictest':<14}{c['cycles']:>8}{c['p50_us']:>9.0f}{c['p99_us']:>9.0f}"
+          f"{c['max_us']:>10.0f}{c['late']:>8}   (misses: wake-ups > 500 us)")
+    runs = [res["main"]] + [r for pair in res["pairs"] for r in pair]
+    for run in runs:
+        if "error" in run:
+            print(f"{run['tag']:<14}error: {run['error']}")
+            continue
+        t = run["status"]["timing"]
+        print(f"{'service ' + run['tag']:<14}{t['cycles']:>8}{t['lateness_p50_us']:>9.0f}"
+              f"{t['lateness_p99_us']:>9.0f}{t['lateness_max_us']:>10.0f}{t['misses']:>8}"
+              f"   compute p50 {t['compute_p50_us']:.0f} p99 {t['compute_p99_us']:.0f} us, "
+              f"bus wait p50 {t.get('bus_wait_p50_us') or 0:.0f} p99 "
+              f"{t.get('bus_wait_p99_us') or 0:.0f} us, "
+              f"process CPU {run['cpu_per_cycle_us']:.0f} us/cycle"
+              + (f", state {run['state_hz']:.1f} Hz, goals {run['goals_accepted']}/"
+                 f"{run['goals_sent']} accepted" if run["loaded"] else ""))
+    print(f"lockstep: {res['lockstep']}")
+
+
+def test_bench_service_runs_without_a_stop(session: dict[str, Any]) -> None:
+    """The figures below are a working loop's only if the service held or moved the gimbal the
+    whole run (a quick stop leaves a loop with nothing to compute) and took the goals."""
+    runs = [session["main"]] + [r for pair in session["pairs"] for r in pair]
+    bad = []
+    for run in runs:
+        if "error" in run:
+            bad.append(f"{run['tag']}: {run['error']}")
+            continue
+        st = run["status"]
+        if st.get("state") not in ("holding", "moving") or st.get("faults"):
+            bad.append(f"{run['tag']}: state {st.get('state')}, faults {st.get('faults')}, "
+                       f"drives {st.get('drive_states')}")
+        elif run["loaded"] and run["goals_accepted"] < 0.9 * run["goals_sent"]:
+            bad.append(f"{run['tag']}: {run['goals_accepted']} of {run['goals_sent']} goals "
+                       "accepted")
+    print(f"\nBENCH service_runs_without_a_stop: {len(runs) - len(bad)} of {len(runs)} runs "
+          "(budget all)")
+    assert not bad, "; ".join(bad)
+
+
+def test_bench_service_lateness_vs_cyclictest(session: dict[str, Any]) -> None:
+    t, c = _timing(session["main"]), session["cyclictest"]
+    check("service_lateness_vs_cyclictest", "p99", t["lateness_p99_us"], 1.5 * c["p99_us"],
+          note=f"1.5 x cyclictest p99 {c['p99_us']:.0f} us, {c['cycles']} cycles, same "
+               f"priority")
+
+
+def test_bench_service_misses_vs_cyclictest(session: dict[str, Any]) -> None:
+    t, c = _timing(session["main"]), session["cyclictest"]
+    check("service_deadline_misses", "count", t["misses"], c["late"], unit="",
+          note="cyclictest's wake-ups later than 500 us")
+
+
+def test_bench_service_compute_per_cycle(session: dict[str, Any]) -> None:
+    t = _timing(session["main"])
+    check("service_compute_per_cycle", "median", t["compute_p50_us"], 150.0)
+
+
+def test_bench_service_exits_on_sigterm(session: dict[str, Any]) -> None:
+    run = session["main"]
+    _timing(run)
+    print(f"\nBENCH service_sigterm: exit {run['exit_code']} after {run['exit_s']:.2f} s "
+          f"(budget exit 0 within 2 s)")
+    assert run["exit_code"] == 0 and run["exit_s"] <= 2.0
+
+
+def test_bench_service_load_moves_lateness_little(session: dict[str, Any]) -> None:
+    quiet = [_timing(q)["lateness_p99_us"] for q, _ in session["pairs"]]
+    loaded = [_timing(ld)["lateness_p99_us"] for _, ld in session["pairs"]]
+    for _, ld in session["pairs"]:  # the load was there: state at its rate
+        assert ld["state_hz"] >= 45.0, f"{ld['tag']}: state at {ld['state_hz']:.1f} Hz"
+    q, ld = statistics.median(quiet), statistics.median(loaded)
+    check("service_lateness_loaded_vs_quiet", "p99", ld, 1.1 * q + 1.0,
+          note=f"1.1 x quiet p99 {q:.0f} us + 1 us; quiet {quiet}, loaded {loaded}")
+
+
+def test_bench_sim_external_lockstep(session: dict[str, Any]) -> None:
+    ls = session["lockstep"]
+    if "error" in ls:
+        pytest.fail(f"lockstep sim --bus external: {ls['error']}")
+    print(f"\nlockstep {SCENARIO}: {ls['cycles']} cycles, pointing error RMS "
+          f"{ls['pointing_rms_deg']} deg")
+    assert ls["cycles"] == round(ls["duration_s"] * 1000), ls  # the whole run, not a stop
+    check("sim_external_lockstep", "run", float(ls["realtime_factor"]), 3.0,
+          unit="x real time", higher_is_better=True, note=SCENARIO)
