@@ -33,19 +33,23 @@ _MAX_POINTS = 5000
 
 
 def _progress_bar(label: str) -> Callable[[int, int], None]:
+    # On a terminal the bar is redrawn at every percent; into a file or a pipe, one line per 25 %
+    tty = sys.stderr.isatty()
+    step = 1 if tty else 25
     last = [-1]
 
     def show(done: int, total: int) -> None:
         if total < _PROGRESS_MIN:
             return
         pct = int(100 * done / max(total, 1))
-        if pct == last[0]:
+        if pct // step == last[0]:
             return
-        last[0] = pct
+        last[0] = pct // step
         bar = "#" * (pct // 4) + "." * (25 - pct // 4)
-        sys.stderr.write(f"\r{label} [{bar}] {pct:3d}%")
-        if done >= total:
-            sys.stderr.write("\n")
+        if tty:
+            sys.stderr.write(f"\r{label} [{bar}] {pct:3d}%" + ("\n" if done >= total else ""))
+        else:
+            sys.stderr.write(f"{label} [{bar}] {pct:3d}%\n")
         sys.stderr.flush()
 
     return show
