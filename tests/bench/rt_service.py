@@ -27,6 +27,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -44,10 +46,49 @@ GOALS = ({"target": [1.0, 1.0, 0.5], "tilt": 0.1, "arrive": 1.0},
 
 
 def _emulator(priority: int) -> list[str]:
-    """``drive-emulator`` under SCHED_FIFO one below the service: the drives answer a SYNC in
-    time, as real drives (hardware) do, instead of waiting for a shared VM's scheduler; what is
-    measured is then the service's loop, not the emulator's turn on the CPU."""
-    return ["chrt", "-f", str(max(1, priority - 1)), str(BIN / "drive-emulator")]
+    """``drive-emulator`` under SCHED_FIFO ``priority``: the drives answer a SYNC in time, as
+    real drives (hardware) do, instead of waiting for a shared VM's scheduler; what is measured
+    is then the service's loop, not the emulator's turn on the CPU."""
+    return ["chrt", "-f", str(max(1, priority)), str(BIN / "drive-emulator")]
+
+
+class Rig:
+    """A running ``drive-emulator`` + ``gimbal-rt run`` pair and a zenoh client session."""
+
+    def __init__(self, svc: Proc, session: zenoh.Session) -> None:
+        self.svc = svc
+        self.session: zenoh.Session | None = session
+
+    def stop(self) -> tuple[int | None, float]:
+        """Close the client, SIGTERM the service: (exit code, seconds it took)."""
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        return self.svc.stop()
+
+
+@contextmanager
+def service_rig(run_dir: Path, tag: str, channel: str, config: Path,
+                emulator_priority: int, ready_s: float = READY_S) -> Iterator[Rig]:
+    """The emulator on udp_multicast ``channel``, then the service with ``config`` once its
+    nodes have booted, ready; whatever happens, everything is stopped at the end."""
+    emu = Proc(_emulator(emulator_priority) + ["-i", "udp_multicast", "-c", channel],
+               f"{tag}-emulator", run_dir)
+    svc: Proc | None = None
+    rig: Rig | None = None
+    try:
+        time.sleep(1.0)  # the emulator's nodes boot before the master looks for them
+        svc = Proc([str(BIN / "gimbal-rt"), "run", "--config", str(config)],
+                   f"{tag}-service", run_dir)
+        svc.wait_ready(ready_s)
+        rig = Rig(svc, client())
+        yield rig
+    finally:
+        if rig is not None:
+            rig.stop()
+        elif svc is not None:
+            svc.stop()
+        emu.stop()
 
 
 def _clk_tck() -> int:
@@ -166,16 +207,10 @@ def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: in
     channel = "239.74.163.7"
     run_dir = tmp / tag
     run_dir.mkdir()
-    emu = Proc(_emulator(priority) + ["-i", "udp_multicast", "-c", channel],
-               f"{tag}-emulator", run_dir)
-    svc: Proc | None = None
-    session: zenoh.Session | None = None
-    try:
-        time.sleep(1.0)  # the emulator's nodes boot before the master looks for them
-        svc = Proc([str(BIN / "gimbal-rt"), "run", "--config",
-                    str(service_config(run_dir, channel, priority))], f"{tag}-service", run_dir)
-        svc.wait_ready(READY_S)
-        session = client()
+    config = service_config(run_dir, channel, priority)
+    with service_rig(run_dir, tag, channel, config, priority - 1) as rig:
+        session, svc = rig.session, rig.svc
+        assert session is not None
         states: list[float] = []
         events: list[dict[str, Any]] = []
         subs = []
@@ -200,24 +235,14 @@ def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: in
         cpu1, t1 = cpu_s(svc.p.pid), time.monotonic()
         for s in subs:
             s.undeclare()
-        session.close()
-        session = None
-        rc, took = svc.stop()
-        svc_out = svc.lines
-        svc = None
+        rc, took = rig.stop()
         cycles = max(1, int(status.get("k", 0)) - int(k0))
         accepted = sum(1 for e in events if e.get("kind") == "goal_accepted")
         return {"tag": tag, "loaded": loaded, "seconds": t1 - t0, "status": status,
                 "cpu_per_cycle_us": (cpu1 - cpu0) / cycles * 1e6, "cycles_measured": cycles,
                 "goals_sent": sent, "goals_accepted": accepted,
                 "state_hz": len(states) / (t1 - t0) if loaded else None,
-                "exit_code": rc, "exit_s": took, "service_tail": svc_out[-3:]}
-    finally:
-        if session is not None:
-            session.close()
-        if svc is not None:
-            svc.stop()
-        emu.stop()
+                "exit_code": rc, "exit_s": took, "service_tail": svc.lines[-3:]}
 
 
 def lockstep(tmp: Path, scenario: str) -> dict[str, Any]:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import statistics
 import subprocess
 import sys
@@ -133,30 +132,20 @@ def service_log_run(tmp: Path, seconds: float, logging: bool, tag: str, priority
                     ) -> dict[str, Any]:
     """drive-emulator + `gimbal-rt run` for ``seconds`` after ready; the service's timing;
     with the log, what it holds. What went wrong as ``error`` (the session goes on)."""
-    from rt_service import BIN, Proc, client, query_status
+    from rt_service import query_status, service_rig
 
     run_dir = tmp / tag
     run_dir.mkdir()
-    # The drives are hardware on the gateway; here a process, given SCHED_FIFO below the
-    # service's loop so that the VM's other load does not make it late.
-    chrt = ["chrt", "-f", str(max(1, priority - 10))] if shutil.which("chrt") else []
-    emu = Proc([*chrt, str(BIN / "drive-emulator"), "-i", "udp_multicast", "-c", CHANNEL],
-               f"{tag}-emulator", run_dir)
-    svc: Any = None
-    session: Any = None
     try:
-        time.sleep(1.0)  # the emulator's nodes boot before the master looks for them
-        svc = Proc([str(BIN / "gimbal-rt"), "run", "--config",
-                    str(_config(run_dir, logging, priority))], f"{tag}-service", run_dir)
-        svc.wait_ready(READY_S)
-        session = client()
-        load0 = os.getloadavg()[0]
-        time.sleep(seconds)
-        status = query_status(session)
-        session.close()
-        session = None
-        rc, took = svc.stop()
-        svc = None
+        # The drives are hardware on the gateway; here a process, given SCHED_FIFO below the
+        # service's loop so that the VM's other load does not make it late.
+        with service_rig(run_dir, tag, CHANNEL, _config(run_dir, logging, priority),
+                         priority - 10, READY_S) as rig:
+            assert rig.session is not None
+            load0 = os.getloadavg()[0]
+            time.sleep(seconds)
+            status = query_status(rig.session)
+            rc, _took = rig.stop()
         out: dict[str, Any] = {"tag": tag, "logging": logging, "seconds": seconds,
                                "timing": status.get("timing", {}), "k": status.get("k"),
                                "state": status.get("state"), "exit_code": rc,
@@ -166,12 +155,6 @@ def service_log_run(tmp: Path, seconds: float, logging: bool, tag: str, priority
         return out
     except Exception as exc:
         return {"tag": tag, "logging": logging, "error": f"{type(exc).__name__}: {exc}"}
-    finally:
-        if session is not None:
-            session.close()
-        if svc is not None:
-            svc.stop()
-        emu.stop()
 
 
 def log_session(plan: dict[str, Any]) -> dict[str, Any]:
