@@ -16,6 +16,11 @@ measurement arrived (the cycle bridges a stale one); ``health()`` names the caus
 hardware progresses with each read/write; ``enabled`` says when the drives follow torques
 again. Every call here is cheap: the cycle makes them every cycle.
 
+Optional, any hardware: ``idle()``, called by the cycle once its row is out and before it
+waits for the next deadline: bounded work that need not be on the timed path (the fieldbus
+books the frames that came in since ``write``, such as the bus's echo of the frames it just
+sent, so that the next ``read`` sends its SYNC without first reading them). It never waits.
+
 Optional, simulation only: ``q_clean`` / ``qd_clean`` (the fault-free sensors, for the FTC's
 open-loop estimation test) and ``sensors`` (the sensor model, for the summary).
 

@@ -9,6 +9,7 @@ import dataclasses
 import gc
 import math
 import threading
+import time
 import warnings
 from typing import Any
 
@@ -24,6 +25,7 @@ from gimbal_rt.cycle import (
     CycleRecord,
     EventList,
     GoalInbox,
+    LockstepClock,
     RealtimeClock,
     RecordSink,
     State,
@@ -559,3 +561,102 @@ def test_record_layout_by_name() -> None:
     assert field_slice("q_ref") == slice(2, 5)
     with pytest.raises(KeyError, match="fields"):
         r.field("nope")
+
+
+def test_timing_stats_count_overruns_and_stalls_apart_from_the_cycles_a_stall_skipped() -> None:
+    ts = TimingStats()
+    for i in range(100):
+        ts.record(1000, 1000, 0, missed=i in (5, 6))
+    ts.record_stall(12)  # one stall of 12 periods
+    ts.record(1000, 1000, 0, missed=False)
+    snap = ts.snapshot()
+    assert (snap["overruns"], snap["stalls"], snap["skipped"]) == (2, 1, 12)
+    assert snap["misses"] == 2 + 12  # every cycle that was not done by its deadline
+    assert snap["max_misses_in_a_row"] == 12
+
+
+def _pm_qos() -> int | None:
+    import os
+    import struct
+
+    from gimbal_rt.cycle.clock import PM_QOS_PATH
+    try:
+        with open(PM_QOS_PATH, "rb") as f:  # reading gives the effective request (s32)
+            return int(struct.unpack("=i", f.read(4))[0])
+    except OSError:
+        return None if os.geteuid() == 0 else -1
+
+
+def test_realtime_clock_holds_the_pm_qos_latency_while_running_and_gives_it_back() -> None:
+    """cyclictest holds /dev/cpu_dma_latency at 0 while it measures; the clock does the same
+    (else one warning names it). The kernel's own reading of the request is the check."""
+    before = _pm_qos()
+    msgs: list[str] = []
+    clock = RealtimeClock(1e-3, lock_memory=False, cpu_dma_latency_us=0, warn=msgs.append)
+    clock.start()
+    try:
+        during = _pm_qos()
+    finally:
+        clock.stop()
+    after = _pm_qos()
+    if before is None or before == -1:  # no device, or not root: named in the warning
+        assert any("/dev/cpu_dma_latency 0 us" in m for m in msgs), msgs
+        return
+    assert during == 0 and not any("cpu_dma_latency" in m for m in msgs)
+    assert after == before
+    with pytest.raises(ValueError, match="cpu_dma_latency_us"):
+        RealtimeClock(1e-3, cpu_dma_latency_us=-5)
+
+
+def test_sinks_idle_is_called_once_per_cycle_after_the_row() -> None:
+    """Sinks hand over to their threads in ``idle`` (after the cycle's work), never in the
+    middle of it: the order of the calls the cycle makes."""
+    calls: list[str] = []
+
+    class _Idle:
+        def on_cycle(self, row: tuple[float, ...]) -> None:
+            calls.append("row")
+
+        def on_event(self, event: Any) -> None:
+            calls.append("event")
+
+        def idle(self) -> None:
+            calls.append("idle")
+
+        def close(self) -> None:
+            pass
+
+    sc = _sc(duration=0.01, goal=[{"at": 0.0, **GOAL}])
+    c = Cycle(spec_from_scenario(sc, GAINS), _Bench(sc), LockstepClock(), [_Idle()])
+    c.run(10)
+    assert calls.count("row") == calls.count("idle") == 10
+    rows = [i for i, x in enumerate(calls) if x == "row"]
+    idles = [i for i, x in enumerate(calls) if x == "idle"]
+    assert all(r < i for r, i in zip(rows, idles, strict=True))
+    assert "event" in calls and calls[-1] == "idle"
+
+
+def test_helper_gate_keeps_helper_work_out_of_the_cycles_wake_up() -> None:
+    """A helper about to work: at once while the cycle's next wake-up is far, else after the
+    wake-up and the cycle's work (sleep never returns early: the order is what is checked)."""
+    from gimbal_rt.cycle.clock import HelperGate
+
+    clock = RealtimeClock(0.01, lock_memory=False, switch_interval=None, warn=lambda m: None)
+    gate = HelperGate(clock, lambda: 0, need_s=300e-6, work_s=600e-6)
+    gate.wait()  # the clock does not run: no wait
+    assert gate.waits == 0
+    clock.start()
+    try:
+        clock.t0_ns = time.monotonic_ns()  # cycle 0 wakes in 9.8 ms: room
+        gate.wait()
+        assert gate.waits == 0
+        # cycle 0 wakes in 100 us: the helper waits until 600 us after that wake-up
+        wake = time.monotonic_ns() + 100_000
+        clock.t0_ns = wake + clock.spin_ns - clock.period_ns
+        gate.wait()
+        assert gate.waits == 1 and time.monotonic_ns() >= wake + gate.work_ns
+        clock.t0_ns -= 50 * clock.period_ns  # the cycle far behind (a stall): no wait
+        gate.wait()
+        assert gate.waits == 1
+    finally:
+        clock.stop()

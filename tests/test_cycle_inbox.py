@@ -11,11 +11,11 @@ from typing import Any
 
 from gimbal_rt.cycle import Cycle, EventList, GoalInbox, Ticket
 from gimbal_rt.cycle.events import EVENT_KINDS
-from gimbal_rt.cycle.inbox import COMMAND_RESERVE
+from gimbal_rt.cycle.inbox import COMMAND_RESERVE, REPLACE_EVERY_S
 from gimbal_rt.model import default_params
 from gimbal_rt.sim.hardware import ModelHardware
 from gimbal_rt.sim.runner import spec_from_scenario
-from gimbal_rt.sim.scenario import scenario_from_dict
+from gimbal_rt.sim.scenario import DT, scenario_from_dict
 from gimbal_rt.synthesis.gains import default_gains
 
 GAINS = default_gains(default_params())
@@ -241,16 +241,20 @@ def test_an_attached_source_is_pulled_a_bounded_number_per_cycle() -> None:
     c.step()
     c.step()  # 4 + 4 + 2, then empty: 3 cycles
     assert ring.payloads == [] and inbox.counts()["pulled"] == 10
-    # ticketless replacing goals coalesce as put's do: one planned per cycle, the newest
-    acc = [e for e in ev.events if e.kind == "goal_accepted" and e.k >= k0]
-    assert [e.data["id"] for e in acc] == ["g3", "g7", "g9"]
-    assert [e.k for e in acc] == [k0, k0 + 1, k0 + 2]
-    assert inbox.counts()["superseded"] == 7 and inbox.counts()["put"] == 1 + 10
     c.step()  # an empty source costs one poll a cycle, nothing else
     assert ring.polls == 4 + 4 + 3 + 1
+    # ticketless replacing goals coalesce as put's do, and one is planned every 20 ms at
+    # most (REPLACE_EVERY_S): the first at once, then the newest of those behind it
+    while c.k < k0 + 21:
+        c.step()
+    acc = [e for e in ev.events if e.kind == "goal_accepted" and e.k >= k0]
+    assert [e.data["id"] for e in acc] == ["g3", "g9"]
+    assert [e.k for e in acc] == [k0, k0 + round(REPLACE_EVERY_S / DT)]
+    assert inbox.counts()["superseded"] == 8 and inbox.counts()["put"] == 1 + 10
     inbox.detach()
+    polls = ring.polls
     c.step()
-    assert ring.polls == 12
+    assert ring.polls == polls
 
 
 def test_a_malformed_payload_from_the_source_is_refused_with_an_event() -> None:

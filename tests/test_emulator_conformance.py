@@ -107,7 +107,10 @@ def test_basenode402_configures_enables_faults_and_resets(
     assert emcy.register == 0x09
     assert _wait(lambda: victim.state == "FAULT")
     assert victim.sdo[0x603F].raw == 0x4310
-    assert nodes[0].state == "OPERATION ENABLED"  # the others go on
+    # the others go on (seen once in a full run on a loaded VM: node 1 in FAULT; its code
+    # says which, next time)
+    assert nodes[0].state == "OPERATION ENABLED", \
+        f"node 1 {nodes[0].state}, error code 0x{nodes[0].sdo[0x603F].raw:04X}"
     victim.reset_from_fault()
     assert victim.state == "OPERATION ENABLED"
     assert _wait(lambda: victim.emcy.active == [])  # the error-reset EMCY cleared it

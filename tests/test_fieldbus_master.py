@@ -142,3 +142,30 @@ def test_real_time_against_a_serving_emulator() -> None:
         thread.join()
         master.close()
         emu.bus.shutdown()
+
+
+def test_the_bus_echo_of_its_own_frames_is_booked_between_cycles_and_not_logged_twice() -> None:
+    """On a bus that hands a sender its own frames (udp_multicast does; here a virtual bus
+    with receive_own_messages), the master's frame tap logs each frame once, as sent, and
+    ``book_pending`` reads the echoes between cycles (the next SYNC goes out at once)."""
+    emu = DriveEmulator(virtual_bus("fb-echo"))
+    bus = can.Bus(interface="virtual", channel="fb-echo", receive_own_messages=True)
+    try:
+        def pump() -> None:
+            emu.poll()
+            emu.lockstep_tick()
+        master = Cia402Master(None, bus=bus, pump=pump, report=lambda s: None)
+        master.start()
+        taps: list[tuple[int, bool]] = []
+        master.frame_tap = lambda t, cob, data, rx: taps.append((cob, rx))
+        for _ in range(20):
+            master.sync()
+            master.send_torques([0.0, 0.0, 0.0])
+            master.book_pending()
+            assert bus.recv(0.0) is None  # the echoes of this cycle's frames: read
+        sent = {cob for cob, rx in taps if not rx}
+        assert {0x080, 0x201, 0x202, 0x203} <= sent
+        assert not [cob for cob, rx in taps if rx and cob in sent], taps[:12]
+        assert sum(1 for cob, rx in taps if rx and 0x181 <= cob <= 0x183) == 60  # TPDO1s
+    finally:
+        bus.shutdown()

@@ -72,6 +72,29 @@ def test_two_devices_with_one_node_id() -> None:
     assert _all_disabled(emus)
 
 
+def test_a_drive_powering_up_during_the_reset_is_not_taken_for_two_devices() -> None:
+    """A drive that sends its power-on boot-up as the master's reset goes out answers twice
+    to that one reset (the drive emulator started beside the service did this); the master
+    resets once more, sees one boot-up each, and starts."""
+    import can
+
+    master, emus = _rig("st-powerup", EmulatorConfig())
+    bus = emus[0].bus
+    first = [True]
+    pump = master._pump
+    assert pump is not None
+
+    def late_power_on() -> None:
+        if first[0]:  # node 1's power-on boot-up, crossing the first reset
+            first[0] = False
+            bus.send(can.Message(arbitration_id=0x701, data=b"\x00", is_extended_id=False))
+        pump()
+    master._pump = late_power_on
+    master.start()
+    assert not first[0]
+    assert all(master.state(n) is State.OPERATION_ENABLED for n in (1, 2, 3))
+
+
 def test_two_sdo_answers_to_one_request() -> None:
     # a second node 2 appears after the boot-ups (powered later): its SDO answers give it away
     channel = "st-dup-sdo"

@@ -74,6 +74,7 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     assert cfg.planner.blend_s == 0.5 and cfg.planner.dt == 0.002
     assert cfg.planner_table == {"blend_s": 0.5}
     assert cfg.realtime.priority is None and cfg.realtime.cpu == 1
+    assert cfg.realtime.cpu_dma_latency_us == 0  # as cyclictest holds it
     assert cfg.state_every == 50  # 10 Hz at 500 Hz
 
 
@@ -107,6 +108,8 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     ("[log]\nrotate_mb = 0", "log.rotate_mb: expected"),
     ("[log]\nenable = true", "log.enable: unknown key"),
     ("[realtime]\npriority = 120", "realtime.priority: expected 0..99"),
+    ("[realtime]\ncpu_dma_latency_us = -2", "realtime.cpu_dma_latency_us: expected -1.."),
+    ("[realtime]\ncpu_dma_latency_us = 'low'", "realtime.cpu_dma_latency_us: expected an int"),
     ("[fieldbus]\nperiod = 0.5", "fieldbus.period: expected"),
     ("[rates]\nstate_hz = 900\n[fieldbus]\nperiod = 0.002", "rates.state_hz: 900 Hz is faster"),
     ("bus = 1", "bus: expected a table"),

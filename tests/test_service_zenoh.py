@@ -276,3 +276,17 @@ def test_cli_refusal_exits_1_and_no_service_exits_2(rig: Rig) -> None:
     assert "no service reachable at tcp/127.0.0.1:" in r.stderr
     r = _cli("goal", "1", "1", "0", "--id", "a/b")
     assert r.returncode == 2 and "--id: 'a/b' is not one zenoh key chunk" in r.stderr
+
+
+def test_event_sink_wakes_the_publisher_after_the_cycle_not_in_it() -> None:
+    """The cycle's events are queued in ``on_event`` (the middle of the cycle: a publisher
+    woken there takes the GIL from it) and the publisher is woken in ``idle``."""
+    sink = EventSink()
+    sink.on_event(Event(7, 0.007, "goal_accepted", {"id": "a"}))
+    assert not sink.wake.is_set()
+    sink.idle()
+    assert sink.wake.is_set()
+    sink.wake.clear()
+    sink.idle()  # nothing new: no wake
+    assert not sink.wake.is_set()
+    assert [m["kind"] for m in sink.drain()] == ["goal_accepted"]

@@ -10,18 +10,24 @@ Real time: deadline k is ``t0 + k * period`` in integer nanoseconds (no accumula
 hours); the thread sleeps (clock_nanosleep, TIMER_ABSTIME, where libc has it) to ``spin_s``
 before the deadline, then spins on time.monotonic_ns, because a sleep's own wake-up latency is
 larger than the spin. While running: SCHED_FIFO at ``priority``, affinity to ``cpu`` and
-mlockall where permitted (else one warning naming what is missing, and the run goes on), and
-the garbage collector frozen and disabled (nothing on the cycle's path needs it), and the
-interpreter's thread switch interval cut to ``switch_interval`` (``sys.setswitchinterval``,
-default 0.2 ms instead of CPython's 5 ms: a zenoh callback or publisher thread holding the GIL
-when the cycle wakes keeps it for up to one interval, so the interval bounds that delay); all
-of it restored by ``stop``.
+mlockall where permitted (else one warning naming what is missing, and the run goes on), the
+PM QoS CPU wake-up latency held at ``cpu_dma_latency_us`` (``/dev/cpu_dma_latency``, 0 by
+default in the service, as cyclictest holds it while it measures: a CPU left to enter an idle
+state is slow to wake for the cycle's timer or the drives' answer; docs/design.md "One cycle"
+has the figures), the garbage collector frozen and disabled (nothing on the cycle's path needs
+it), and the interpreter's thread switch interval cut to ``switch_interval``
+(``sys.setswitchinterval``, default 0.2 ms instead of CPython's 5 ms: a zenoh callback or
+publisher thread holding the GIL when the cycle wakes keeps it for up to one interval, so the
+interval bounds that delay; :class:`HelperGate` keeps the helpers' bursts out of the wake-up);
+all of it restored by ``stop``.
 
 Re-anchoring: :meth:`RealtimeClock.reanchor` makes a given cycle due one period from now (the
 cycle calls it when it starts running and after a blocking ``hardware.enable()``); a wake-up
-more than ``stall_periods`` periods late is a stall: the clock re-anchors itself at once and
-says how many cycles were skipped (``stalled``), which the cycle counts once as misses, rather
-than running the backlog back to back as a thousand misses in a row.
+more than ``stall_periods`` periods late (default one) is a stall: the clock re-anchors itself
+at once and says how many cycles were skipped (``stalled``), which the cycle counts once, with
+the cycles skipped, rather than running the backlog back to back: SYNCs closer together than
+the period the drives were told, and every cycle of the backlog a miss (a 4.6 ms stall of this
+VM made five in a row). cyclictest skips the periods a late wake-up missed alike.
 """
 
 from __future__ import annotations
@@ -30,13 +36,15 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 import sys
 import time
 import warnings
 from collections.abc import Callable
 from typing import Any, Protocol
 
-__all__ = ["Clock", "LockstepClock", "RealtimeClock", "TimingStats", "HIST_BINS_US"]
+__all__ = ["Clock", "HelperGate", "LockstepClock", "RealtimeClock", "TimingStats",
+           "HIST_BINS_US"]
 
 #: Histogram bins: 1 us wide from 0 to HIST_BINS_US us; longer values go to an overflow bin
 #: (their maximum is kept exactly).
@@ -44,6 +52,9 @@ HIST_BINS_US = 20000
 
 #: GIL switch interval while a RealtimeClock runs (s); CPython's default is 5 ms.
 SWITCH_INTERVAL = 2e-4
+
+#: The PM QoS CPU wake-up latency request (Documentation/power/pm_qos_interface.rst).
+PM_QOS_PATH = "/dev/cpu_dma_latency"
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -114,6 +125,7 @@ class RealtimeClock:
     """Absolute 1 kHz (``period`` s) deadlines on CLOCK_MONOTONIC; see the module docstring.
 
     ``priority``: SCHED_FIFO priority of the cycle's thread (None: leave the policy alone);
+    ``cpu_dma_latency_us``: the PM QoS wake-up latency to hold while running (None: leave it);
     ``cpu``: pin the cycle's thread to this CPU (None: leave it); ``lock_memory``: mlockall;
     ``warn``: where the one warning about what could not be had goes (default warnings.warn);
     ``stall_periods``: a wake-up later than this many periods re-anchors the deadlines (see
@@ -126,8 +138,9 @@ class RealtimeClock:
 
     def __init__(self, period: float, priority: int | None = None, cpu: int | None = None,
                  lock_memory: bool = True, spin_s: float = 200e-6,
-                 warn: Callable[[str], None] | None = None, stall_periods: int = 10,
-                 switch_interval: float | None = SWITCH_INTERVAL) -> None:
+                 warn: Callable[[str], None] | None = None, stall_periods: int = 1,
+                 switch_interval: float | None = SWITCH_INTERVAL,
+                 cpu_dma_latency_us: int | None = None) -> None:
         if not (period > 0.0) or period > 10.0:
             raise ValueError(f"clock period: expected (0, 10] s, got {period!r}")
         if priority is not None and not 1 <= priority <= 99:
@@ -141,6 +154,10 @@ class RealtimeClock:
         if switch_interval is not None and not 1e-6 <= switch_interval <= 0.1:
             raise ValueError(f"clock switch_interval: expected 1e-6..0.1 s, got "
                              f"{switch_interval!r}")
+        if cpu_dma_latency_us is not None and not 0 <= cpu_dma_latency_us < 2**31:
+            raise ValueError(f"clock cpu_dma_latency_us: expected 0..2**31-1 us, got "
+                             f"{cpu_dma_latency_us!r}")
+        self.cpu_dma_latency_us = cpu_dma_latency_us
         self.switch_interval = switch_interval
         self.period = period
         self.period_ns = round(period * 1e9)
@@ -202,6 +219,8 @@ class RealtimeClock:
                                     "grant CAP_IPC_LOCK)")
             else:
                 self._restore.append(lambda: libc.munlockall())
+        if self.cpu_dma_latency_us is not None:
+            self._hold_pm_qos(self.cpu_dma_latency_us)
         if self._sleep_abs is None:
             self.missing.append("clock_nanosleep (relative sleeps instead)")
         if self.missing:
@@ -222,6 +241,23 @@ class RealtimeClock:
             self._restore.append(lambda: sys.setswitchinterval(old_si))
         self.t0_ns = time.monotonic_ns()
         self.started = True
+
+    def _hold_pm_qos(self, us: int) -> None:
+        """Hold the PM QoS CPU latency request at ``us`` until :meth:`stop` (the kernel keeps
+        it while the file stays open, and drops it when it is closed or the process dies)."""
+        try:
+            fd = os.open(PM_QOS_PATH, os.O_WRONLY)
+        except OSError as exc:
+            why = ("not present" if isinstance(exc, FileNotFoundError) else _why(exc))
+            self.missing.append(f"{PM_QOS_PATH} {us} us ({why})")
+            return
+        try:
+            os.write(fd, struct.pack("=i", us))
+        except OSError as exc:
+            os.close(fd)
+            self.missing.append(f"{PM_QOS_PATH} {us} us ({_why(exc)})")
+            return
+        self._restore.append(lambda: os.close(fd))
 
     def stop(self) -> None:
         """Give back everything :meth:`start` took, newest first."""
@@ -276,6 +312,43 @@ class RealtimeClock:
         elif self.stalled:
             self.stalled = 0
         return late * 1e-9
+
+
+class HelperGate:
+    """Where a helper thread of the cycle's process (the zenoh publisher, the log's event
+    forwarder) does its Python work: not across the cycle's next wake-up.
+
+    A thread that holds the GIL when the cycle wakes keeps the cycle waiting for up to a switch
+    interval; woken in the cycle's ``idle`` it starts in the time left before the next
+    deadline, but a burst of work (the events of a goal, echoed, encoded, published and
+    forwarded) can run into that deadline. :meth:`wait`, called before each unit of such work,
+    returns at once while the cycle's next wake-up (its deadline minus the clock's spin) is at
+    least ``need_s`` away, and otherwise sleeps until ``work_s`` after that wake-up, when the
+    cycle's bus wait and compute are normally done. It never waits while the clock does not
+    run or the cycle is behind by more than ``work_s`` (a stall, a start-up): it cannot block
+    a helper for long. ``next_cycle``: the index of the cycle due next (``Cycle.k``).
+    """
+
+    def __init__(self, clock: RealtimeClock, next_cycle: Callable[[], int],
+                 need_s: float = 300e-6, work_s: float = 600e-6) -> None:
+        self._clock = clock
+        self._next = next_cycle
+        self.need_ns = round(need_s * 1e9)
+        self.work_ns = round(work_s * 1e9)
+        #: Waits made so far (for the curious; not on any path that matters).
+        self.waits = 0
+
+    def wait(self) -> None:
+        c = self._clock
+        if not c.started:
+            return
+        room = (c.t0_ns + (self._next() + 1) * c.period_ns - c.spin_ns) - time.monotonic_ns()
+        if room >= self.need_ns:
+            return
+        pause = room + self.work_ns
+        if pause > 0:
+            self.waits += 1
+            time.sleep(pause * 1e-9)
 
 
 def _why(exc: BaseException) -> str:
@@ -348,6 +421,11 @@ class TimingStats:
         self.bus_wait = _Hist()
         self.cycles = 0
         self.misses = 0
+        #: Cycles that ran and ended after the next deadline (``misses`` without the stalls).
+        self.overruns = 0
+        #: Stalls (wake-ups so late the clock re-anchored) and the cycles they skipped.
+        self.stalls = 0
+        self.skipped = 0
         self.in_a_row = 0
         self.max_in_a_row = 0
 
@@ -358,6 +436,7 @@ class TimingStats:
         self.cycles += 1
         if missed:
             self.misses += 1
+            self.overruns += 1
             self.in_a_row += 1
             if self.in_a_row > self.max_in_a_row:
                 self.max_in_a_row = self.in_a_row
@@ -367,13 +446,22 @@ class TimingStats:
     def record_stall(self, skipped: int) -> None:
         """A stall of the loop: ``skipped`` cycles that never ran count as misses in a row."""
         self.misses += skipped
+        self.stalls += 1
+        self.skipped += skipped
         self.in_a_row += skipped
         if self.in_a_row > self.max_in_a_row:
             self.max_in_a_row = self.in_a_row
 
     def snapshot(self) -> dict[str, Any]:
-        """Percentiles (us, upper bin edges: 1 us resolution), maxima, misses, cycles."""
+        """Percentiles (us, upper bin edges: 1 us resolution), maxima, misses, cycles.
+
+        ``misses`` = ``overruns`` (cycles that ended after the next deadline) + ``skipped``
+        (cycles a stall skipped); ``stalls`` counts the stalls themselves, so that
+        ``overruns + stalls`` counts late cycles as cyclictest counts late wake-ups (it skips
+        the periods a late wake-up missed, as this clock does, and counts the wake-up once)."""
         out: dict[str, Any] = {"cycles": self.cycles, "misses": self.misses,
+                               "overruns": self.overruns, "stalls": self.stalls,
+                               "skipped": self.skipped,
                                "max_misses_in_a_row": self.max_in_a_row}
         for name, h, ps in (("lateness", self.lateness, (0.5, 0.99)),
                             ("compute", self.compute, (0.5, 0.99)),

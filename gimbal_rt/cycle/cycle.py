@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 from gimbal_rt.control.controller import GimbalController
 from gimbal_rt.cycle.clock import Clock, LockstepClock, TimingStats
 from gimbal_rt.cycle.events import Event
-from gimbal_rt.cycle.inbox import COMMANDS, GoalInbox, Ticket
+from gimbal_rt.cycle.inbox import COMMANDS, REPLACE_EVERY_S, GoalInbox, Ticket
 from gimbal_rt.cycle.lifecycle import STATE_CODES, State
 from gimbal_rt.cycle.sinks import Sink
 from gimbal_rt.cycle.spec import CycleSpec
@@ -184,6 +184,9 @@ class Cycle:
         # Inbox counters reported at most once per second (one int compare per cycle).
         self._report_every = max(1, round(1.0 / spec.dt))
         self._next_report = self._report_every
+        # Ticketless replacing goals taken at most every REPLACE_EVERY_S (gimbal_rt.cycle.inbox).
+        self._replace_every = max(1, round(REPLACE_EVERY_S / spec.dt))
+        self._next_replace_k = 0
         self._reported = (0, 0, 0)  # superseded, dropped, refused_full
         self._zero = np.zeros(3)
         # Bridging of stale measurements.
@@ -195,6 +198,8 @@ class Cycle:
         self.bridged_axes = [0, 0, 0]
         self._health = hw.health
         self._fresh: Sequence[bool] = hw.fresh
+        # Optional (gimbal_rt.hardware): work between cycles, off the timed path.
+        self._idle = getattr(hw, "idle", None)
         # Optional, simulation only (gimbal_rt.hardware): the fault-free sensors.
         self._q_clean = getattr(hw, "q_clean", None)
         self._qd_clean = getattr(hw, "qd_clean", None)
@@ -222,6 +227,8 @@ class Cycle:
         self.sinks = list(sinks)
         self._on_cycle = tuple(s.on_cycle for s in self.sinks if getattr(s, "rows", True))
         self._on_event = tuple(s.on_event for s in self.sinks)
+        idles = (getattr(s, "idle", None) for s in self.sinks)
+        self._on_idle = tuple(f for f in idles if callable(f))
 
     def add_sink(self, sink: Sink) -> None:
         self.set_sinks([*self.sinks, sink])
@@ -395,6 +402,13 @@ class Cycle:
         while arr and arr[0][0] <= k:
             self._arrived(k, s)
         self.k = k + 1
+        # Off the timed path: the hardware's and the sinks' hand-over work (a thread woken in
+        # the middle of the cycle would take the GIL from it; woken now, it has the time until
+        # the next deadline).
+        if self._idle is not None:
+            self._idle()
+        for idle in self._on_idle:
+            idle()
 
     def _feed_goals(self, k: int) -> None:
         goals = self._goals
@@ -459,10 +473,14 @@ class Cycle:
         if inbox.source is not None:
             inbox.pull()
         goals = True
+        replacing = k >= self._next_replace_k  # paced: see gimbal_rt.cycle.inbox
         for _ in range(inbox.per_cycle):
-            entry = inbox.take_entry(goals)
+            entry = inbox.take_entry(goals, replacing)
             if entry is None:
                 return
+            if replacing and inbox.is_replacing(entry):
+                replacing = False
+                self._next_replace_k = k + self._replace_every
             request, ticket = entry[0], entry[1]
             if inbox.is_malformed(entry):
                 self._emit(k, "goal_refused", {"id": None, "error": str(request),

@@ -21,6 +21,11 @@ Under load (a goal flood):
   ticket (``{"ok": false, "error": "inbox full (N pending)"}``, counted ``refused_full``) or,
   ticketless, dropped and counted (``dropped``). Commands have ``COMMAND_RESERVE`` places more,
   so a ``stop`` still gets in behind a full inbox of goals;
+- pace: the cycle takes a ticketless replacing goal at most every ``REPLACE_EVERY_S`` (20 ms;
+  :meth:`take_entry` ``replacing``), holding it at the head meanwhile, where the puts behind it
+  coalesce into it: a stream of puts (a joystick, a flood) is planned at 50 Hz at most, its
+  newest goal always, and what stays of a flood's cost in the cycle is the parsing of the
+  payloads it pulls. Goals with a ticket, queued goals and commands are not paced;
 - ``counts()``: these counters (the cycle puts them in its status and reports them as one
   aggregated event per second at most).
 
@@ -51,12 +56,14 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from typing import Any
 
-__all__ = ["GoalInbox", "Ticket", "COMMANDS", "COMMAND_RESERVE", "SOURCE_PER_CYCLE"]
+__all__ = ["GoalInbox", "Ticket", "COMMANDS", "COMMAND_RESERVE", "REPLACE_EVERY_S",
+           "SOURCE_PER_CYCLE"]
 
 COMMANDS = ("stop", "fault_reset", "enable")
 COMMAND_RESERVE = 16  # places for commands beyond the goals' capacity
 
 SOURCE_PER_CYCLE = 4  # payloads pulled from an attached source per cycle at most
+REPLACE_EVERY_S = 0.02  # a ticketless replacing goal is taken at most this often (s)
 
 # Entry kinds: [request, ticket, kind] lists in the deque (_BAD: request is the Exception of
 # a malformed payload from the source).
@@ -227,10 +234,10 @@ class GoalInbox:
         if ticket is not None:
             ticket.set({"ok": False, "error": f"inbox full ({full} pending)"})
 
-    def take_entry(self, goals: bool = True) -> list[Any] | None:
+    def take_entry(self, goals: bool = True, replacing: bool = True) -> list[Any] | None:
         """The cycle's side: the oldest live entry ``[request, ticket, kind]``, or None (empty;
-        the head is a goal and ``goals`` is False; a producer holds the lock). The cycle never
-        waits here."""
+        the head is a goal and ``goals`` is False, or a ticketless replacing goal and
+        ``replacing`` is False; a producer holds the lock). The cycle never waits here."""
         lock = self._lock
         if not lock.acquire(False):
             return None
@@ -243,6 +250,8 @@ class GoalInbox:
                     q.popleft()
                     continue
                 if not goals and (kind == _GOAL or kind == _REPLACE):
+                    return None
+                if not replacing and kind == _REPLACE:
                     return None
                 q.popleft()
                 if kind == _CMD:
@@ -268,6 +277,11 @@ class GoalInbox:
     def is_malformed(entry: list[Any]) -> bool:
         """A malformed payload from the source (``entry[0]`` is the Exception saying why)."""
         return entry[2] == _BAD
+
+    @staticmethod
+    def is_replacing(entry: list[Any]) -> bool:
+        """A ticketless replacing goal (a zenoh put on ``goal`` without ``queue``)."""
+        return entry[2] == _REPLACE
 
     @staticmethod
     def is_goal(entry: list[Any]) -> bool:

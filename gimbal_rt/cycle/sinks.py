@@ -22,7 +22,15 @@ Row = tuple[float, ...]
 
 
 class Sink(Protocol):
-    """A sink may set ``rows = False`` (class attribute) to be spared ``on_cycle`` calls."""
+    """A sink may set ``rows = False`` (class attribute) to be spared ``on_cycle`` calls.
+
+    Optional: ``idle()``, called once per cycle after the cycle's work is done (its row out,
+    before it waits for the next deadline). A sink that hands over to a thread of its own wakes
+    that thread there, not in ``on_event``: a thread woken in the middle of the cycle competes
+    with it for the GIL (and, the switch interval being 0.2 ms, takes it for that long), one
+    woken in ``idle`` has the time left until the next deadline. ``idle`` must be O(1) when
+    nothing is pending.
+    """
 
     def on_cycle(self, row: Row) -> None:
         """This cycle's row (record.COLUMNS order); hand it over, nothing else."""

@@ -46,6 +46,10 @@ class FieldbusHardware:
         """Position targets (rad) for the drives' cascades; they act from the next SYNC on."""
         self.master.send_positions(q_ref)
 
+    def idle(self) -> None:
+        """Between cycles: book the frames received since ``write`` (gimbal_rt.hardware)."""
+        self.master.book_pending()
+
     def truth(self) -> tuple[float, ...] | None:
         return self._truth() if self._truth is not None else None
 

@@ -189,6 +189,10 @@ class Cia402Master:
         self.load: BusLoad | None = None
         #: Called for every frame sent and received (the MCAP /can/frames channel); O(1).
         self.frame_tap: FrameTap | None = None
+        # Ids this master has sent: a frame with one of them coming back is the bus's echo of
+        # our own (udp_multicast delivers every frame to its sender too; SocketCAN does not),
+        # not traffic of the drives, and is not tapped (the log has it once, as sent).
+        self._sent_ids: set[int] = set()
         self._sync = can.Message(arbitration_id=SYNC, data=b"", is_extended_id=False)
         self._rpdo_st = struct.Struct("<Hi" if self.csp else "<Hh")
         self._rpdo = [can.Message(arbitration_id=(0x300 if self.csp else 0x200) + x,
@@ -234,6 +238,7 @@ class Cia402Master:
 
     # ------------------------------------------------------------------ frames
     def _tx(self, msg: can.Message) -> None:
+        self._sent_ids.add(msg.arbitration_id)
         tap = self.frame_tap
         if tap is not None:
             tap(time.monotonic(), msg.arbitration_id, bytes(msg.data), False)
@@ -251,7 +256,7 @@ class Cia402Master:
         msg = self.bus.recv(timeout)
         if msg is not None:
             tap = self.frame_tap
-            if tap is not None:
+            if tap is not None and msg.arbitration_id not in self._sent_ids:
                 tap(time.monotonic(), msg.arbitration_id, bytes(msg.data), True)
         return msg
 
@@ -467,7 +472,19 @@ class Cia402Master:
         return self.load
 
     def _boot(self) -> None:
-        """NMT reset communication; every node must send exactly one boot-up."""
+        """NMT reset communication; every node must send exactly one boot-up.
+
+        A drive that powers up while the reset goes out sends two (its power-on boot-up, then
+        the reset's), as two devices on one node id do: seen twice, the reset is sent once
+        more, and only a second count above one is a duplicate node (the drive emulator
+        started beside the service, as systemd starts them, tripped the first count)."""
+        self._boot_once()
+        if any(c > 1 for c in self._boots):
+            self._boot_once()
+        self._check_duplicates("boot", "boot-up", "boot-ups for one NMT reset communication",
+                               self._boots, 1)
+
+    def _boot_once(self) -> None:
         cfg = self.config
         # Frames from before (a boot-up at the drives' power-on, a previous run) are not ours.
         while self.bus.recv(0.0) is not None:
@@ -494,8 +511,6 @@ class Cia402Master:
                 f"node {missing[0]}, boot, 0x{HEARTBEAT + missing[0]:03X} boot-up: none {wait} "
                 f"after NMT reset communication (missing: {', '.join(map(str, missing))}; "
                 f"is the drive powered, on this bus, with this node id?)")
-        self._check_duplicates("boot", "boot-up", "boot-ups for one NMT reset communication",
-                               self._boots, 1)
 
     def _check_duplicates(self, step: str, obj: str, what: str,
                           counts: list[int] | None = None, expected: int = 0) -> None:
@@ -726,16 +741,24 @@ class Cia402Master:
                 self._phase = _DISABLED
 
     # ------------------------------------------------------------------ the cycle
+    def book_pending(self) -> None:
+        """Handle every frame already received, without waiting: between cycles, so that
+        the next :meth:`sync` sends its SYNC at once (on a bus that echoes a sender's frames,
+        udp_multicast, the RPDOs just sent come back here). Bounded by the socket's backlog."""
+        handle = self._handle
+        recv = self._recv
+        while (msg := recv(0.0)) is not None:
+            handle(msg)
+
     def sync(self) -> tuple[list[float], list[float]]:
         """SYNC out, then the TPDO1s: (q, qd) of every node in SI (lists updated in place).
 
         A node whose TPDO1 does not come in time keeps its previous values (``fresh`` False
         for it, ``missed`` counts it). Then the health checks and the walks' next step.
         """
+        self.book_pending()  # late frames of the last cycle first (mostly done in idle())
         handle = self._handle
         recv = self._recv
-        while (msg := recv(0.0)) is not None:  # late frames of the last cycle: booked first
-            handle(msg)
         fresh = self.fresh
         true_fresh = self._true_fresh
         truth = self.config.truth_pdo

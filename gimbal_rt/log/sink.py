@@ -20,6 +20,7 @@ room instead. Must not encode or do I/O on the caller's thread beyond this hand-
 
 from __future__ import annotations
 
+import collections
 import errno
 import json
 import os
@@ -82,6 +83,10 @@ class McapSink:
         self._proc: Any = None
         self._thread: threading.Thread | None = None
         self._events: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._pending: collections.deque[Any] = collections.deque()  # this cycle's events
+        #: Set by the service: the forwarder waits for room before the cycle's wake-up
+        #: (gimbal_rt.cycle.clock.HelperGate, any object with ``wait()``); None: no wait.
+        self.gate: Any = None
         self._result: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         if mode == "process":
             # A fresh interpreter (not multiprocessing, which would re-import the caller's
@@ -127,10 +132,22 @@ class McapSink:
         try:
             while True:
                 item = self._events.get()
-                if item is None:
-                    break
-                pickle.dump(item, stdin)
+                if self.gate is not None:  # once per batch (see ZenohIO._publisher)
+                    self.gate.wait()
+                batch = [item]
+                while item is not None:
+                    try:
+                        item = self._events.get_nowait()
+                    except queue.Empty:
+                        break
+                    batch.append(item)
+                for it in batch:
+                    if it is None:
+                        break
+                    pickle.dump(it, stdin)
                 stdin.flush()
+                if batch[-1] is None:
+                    break
         except (BrokenPipeError, OSError):
             pass
         finally:
@@ -168,8 +185,16 @@ class McapSink:
             time.sleep(0.0005)
 
     def on_event(self, event: Any) -> None:
-        """Hand one event over (``k``, ``t``, ``kind``, ``data`` of gimbal_rt's Event)."""
-        self._events.put((int(event.k), float(event.t), str(event.kind), dict(event.data)))
+        """Hand one event over (``k``, ``t``, ``kind``, ``data`` of gimbal_rt's Event); it
+        reaches the writer's queue at :meth:`idle` (or :meth:`close`)."""
+        self._pending.append((int(event.k), float(event.t), str(event.kind), dict(event.data)))
+
+    def idle(self) -> None:
+        """After the cycle's work (gimbal_rt.cycle.sinks.Sink): the events of this cycle go to
+        the queue now, so the thread that forwards them wakes outside the cycle's timed part."""
+        pending = self._pending
+        while pending:
+            self._events.put(pending.popleft())
 
     def update_metadata(self, extra: Mapping[str, str]) -> None:
         """Metadata keys known only once the run started (the service: the drives' torque
@@ -201,6 +226,7 @@ class McapSink:
             return
         self._closed = True
         self.rows.close_producer()
+        self.idle()
         self._events.put(None)
         try:
             self.stats = self._expect("done", _CLOSE_TIMEOUT_S)

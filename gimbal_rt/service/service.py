@@ -32,7 +32,7 @@ from typing import Any
 
 from gimbal_rt.control.controller import ControllerConfig
 from gimbal_rt.control.ipd import IpdConfig
-from gimbal_rt.cycle.clock import RealtimeClock
+from gimbal_rt.cycle.clock import HelperGate, RealtimeClock
 from gimbal_rt.cycle.cycle import Cycle
 from gimbal_rt.cycle.inbox import GoalInbox
 from gimbal_rt.cycle.spec import CycleSpec
@@ -102,6 +102,19 @@ class _WatchdogSink:
         pass
 
 
+def _line_writer(name: str) -> Callable[[str], None]:
+    """Whole lines to ``sys.<name>`` from any thread: print() writes the text and its newline
+    separately, so lines of the publisher's event echo and of the main thread ran together."""
+    lock = threading.Lock()
+
+    def write(s: str) -> None:
+        stream = getattr(sys, name)
+        with lock:
+            stream.write(s + "\n")
+            stream.flush()
+    return write
+
+
 class Service:
     """One gimbal's service (see the module docstring). ``run()`` returns the exit code."""
 
@@ -114,8 +127,8 @@ class Service:
         self.foxglove_port = foxglove
         self.foxglove: Any = None  # the FoxgloveSink
         self.foxglove_bound: int | None = None  # the port it serves on
-        self._out = out or (lambda s: print(s, flush=True))
-        self._err = err or (lambda s: print(s, file=sys.stderr, flush=True))
+        self._out = out or _line_writer("stdout")
+        self._err = err or _line_writer("stderr")
         self._stop = threading.Event()
         self._signal: str | None = None
         self._warned: set[str] = set()
@@ -237,6 +250,7 @@ class Service:
         sinks.append(_WatchdogSink(watchdog.kick, _test_hang(self._warn)))
         clock = RealtimeClock(cfg.fieldbus.period, priority=cfg.realtime.priority,
                               cpu=cfg.realtime.cpu, lock_memory=cfg.realtime.lock_memory,
+                              cpu_dma_latency_us=cfg.realtime.cpu_dma_latency_us,
                               warn=self._warn)
         cycle = Cycle(spec, hardware, clock, sinks, inbox)
 
@@ -249,6 +263,13 @@ class Service:
         io = ZenohIO(session, cfg.id, inbox, cycle.status, state_sink, event_sink,
                      cfg.state_hz, context=context,
                      echo=self._echo, echo_line=self._out)
+        # The helper threads' bursts (a goal's events echoed, published, logged) keep out of
+        # the cycle's wake-up (measured: without, a goal every 100 ms moved lateness p99 from
+        # 23-26 to 33-38 us).
+        gate = HelperGate(clock, lambda: cycle.k)
+        io.gate = gate
+        if log_sink is not None:
+            log_sink.gate = gate
         self._closers = [c for c in self._closers if c[0] != "zenoh session"]
         self._closing("zenoh", io.close)  # io closes the session after its threads
         self._check_stop()

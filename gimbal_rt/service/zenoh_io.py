@@ -51,6 +51,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from gimbal_rt.cycle.clock import HelperGate
 from gimbal_rt.cycle.events import Event
 from gimbal_rt.cycle.inbox import COMMANDS, Ticket
 from gimbal_rt.cycle.lifecycle import state_from_code
@@ -238,18 +239,29 @@ def parse_goal(payload: bytes) -> dict[str, Any] | Exception:
 
 # ------------------------------------------------------------------------------- sinks
 class StateSink:
-    """Keeps the row of every ``every``-th cycle for the publisher (cycle thread, O(1))."""
+    """Keeps the row of every ``every``-th cycle for the publisher (cycle thread, O(1)) and
+    wakes the publisher (``wake``, set by ZenohIO) in ``idle``, after the cycle's work: the
+    state goes out in the time left before the next deadline, at the cycle's own rate."""
 
     def __init__(self, every: int) -> None:
         self.every = max(1, int(every))
         self._n = 0
         self.latest: tuple[float, ...] | None = None  # one reference store: atomic
+        self.wake: threading.Event | None = None
+        self._new = False
 
     def on_cycle(self, row: tuple[float, ...]) -> None:
         self._n += 1
         if self._n >= self.every:
             self._n = 0
             self.latest = row
+            self._new = True
+
+    def idle(self) -> None:
+        if self._new:
+            self._new = False
+            if self.wake is not None:
+                self.wake.set()
 
     def on_event(self, event: Event) -> None:
         pass
@@ -259,12 +271,14 @@ class StateSink:
 
 
 class EventSink:
-    """Queues the cycle's events for the publisher (bounded: the oldest are dropped, counted)."""
+    """Queues the cycle's events for the publisher (bounded: the oldest are dropped, counted);
+    the publisher is woken in ``idle`` (gimbal_rt.cycle.sinks.Sink), after the cycle's work."""
 
     def __init__(self, capacity: int = 4096) -> None:
         self._q: collections.deque[dict[str, Any] | Event] = collections.deque(maxlen=capacity)
         self.dropped = 0
         self.wake = threading.Event()
+        self._pending = False
 
     def on_cycle(self, row: tuple[float, ...]) -> None:
         pass
@@ -274,7 +288,12 @@ class EventSink:
         if len(q) == q.maxlen:
             self.dropped += 1
         q.append(event)  # deque.append is atomic: no lock on the cycle's thread
-        self.wake.set()
+        self._pending = True
+
+    def idle(self) -> None:
+        if self._pending:
+            self._pending = False
+            self.wake.set()
 
     def local(self, kind: str, data: Mapping[str, Any]) -> None:
         """An event raised here (malformed goal), not by the cycle: no cycle number."""
@@ -321,6 +340,10 @@ class ZenohIO:
         self._status = status
         self._state = state
         self._events = events
+        #: Set by the service: the publisher's work waits for room before the cycle's wake-up
+        #: (gimbal_rt.cycle.clock.HelperGate); None: no wait (tests, no real-time clock).
+        self.gate: HelperGate | None = None
+        state.wake = events.wake  # one publisher, woken by either sink after the cycle's work
         self._period = 1.0 / state_hz
         self._context = context
         self._echo = echo
@@ -407,12 +430,19 @@ class ZenohIO:
 
     # ---- the publisher: state at state_hz, events as they come
     def _publisher(self) -> None:
+        """Woken by the cycle after its work (StateSink and EventSink ``idle``): a new state
+        row (every ``every``-th cycle: the state rate is the cycle's), events. Its own timer,
+        two state periods, only matters while the cycle does not run (a thread that woke on
+        a timer of its own would take the GIL from the cycle in the middle of it)."""
         last: tuple[float, ...] | None = None
         wake = self._events.wake
-        next_state = time.monotonic()
         while not self._stop.is_set():
-            wake.wait(max(0.0, next_state - time.monotonic()))  # events wake us early
+            wake.wait(2.0 * self._period)
             wake.clear()
+            # One gate check per batch, not per message: per message, a flood's events (two a
+            # cycle) outran the publisher and were dropped from its bounded queue.
+            if self.gate is not None:
+                self.gate.wait()
             try:
                 for msg in self._events.drain():
                     self._pub_events.put(_safe_dumps(msg))
@@ -422,9 +452,6 @@ class ZenohIO:
                 now = time.monotonic()
                 if now - self._echo_t0 >= 1.0:
                     self._second(now)
-                if now < next_state:
-                    continue
-                next_state = max(next_state + self._period, now)
                 row = self._state.latest
                 if row is not None and row is not last:
                     last = row

@@ -167,7 +167,8 @@ class SimRunner:
             hardware = ModelHardware(sc, self.params, position_mode=sc.mode == "drive-pid")
         self.hardware = hardware
         self.sensors = getattr(hardware, "sensors", None)
-        self.clock = RealtimeClock(DT) if realtime else LockstepClock()
+        self.clock = (RealtimeClock(DT, cpu_dma_latency_us=0) if realtime  # as the service
+                      else LockstepClock())
         self.cycle = Cycle(self.spec, hardware, self.clock)
         self.controller = self.cycle.controller
         self.metrics = Metrics(sc)

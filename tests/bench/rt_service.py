@@ -9,11 +9,13 @@ published, ``.../status`` queried), spoken with plain eclipse-zenoh, not the pro
 The session, in this order (the VM stalls now and then: the yardstick right before, the two
 settings interleaved and repeated):
 
-1. cyclictest at the service's priority for as many cycles as the main run;
+1. cyclictest at the service's priority for as many cycles as the main run, then the transport's
+   own floor for as many (udp_floor.py: a ping answered by three frames, python-can only);
 2. the main run: drive-emulator + ``gimbal-rt run`` on udp_multicast for ``main_s``, loaded
    (a goal every 100 ms, a subscriber to ``state`` at 50 Hz and to ``events``); the service's
    own ``status`` timing at the end, its process CPU time, SIGTERM and its exit code;
-3. ``pairs`` x (quiet run, loaded run) of ``pair_s`` each, fresh processes each time;
+3. ``pairs`` x (quiet run, loaded run, flooded run: 10,000 goal puts/s from
+   tests/reliability/flood.py) of ``pair_s`` each, fresh processes each time;
 4. ``gimbal-rt sim SCENARIO --bus external`` in lockstep against ``drive-emulator
    --scenario SCENARIO``: the summary's real-time factor.
 """
@@ -192,18 +194,19 @@ def service_config(tmp: Path, channel: str, priority: int) -> Path:
     return path
 
 
-def service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: int
-                ) -> dict[str, Any]:
-    """drive-emulator + `gimbal-rt run` for ``seconds`` after ready, quiet or loaded; what
-    went wrong as ``error`` (the rest of the session goes on)."""
+def service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: int,
+                flood: bool = False) -> dict[str, Any]:
+    """drive-emulator + `gimbal-rt run` for ``seconds`` after ready, quiet or loaded, or
+    flooded (tests/reliability/flood.py, its own process: 10,000 goal puts/s); what went wrong
+    as ``error`` (the rest of the session goes on)."""
     try:
-        return _service_run(tmp, seconds, loaded, tag, priority)
+        return _service_run(tmp, seconds, loaded, tag, priority, flood)
     except Exception as exc:
         return {"tag": tag, "loaded": loaded, "error": f"{type(exc).__name__}: {exc}"}
 
 
-def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: int
-                 ) -> dict[str, Any]:
+def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: int,
+                 flood: bool = False) -> dict[str, Any]:
     channel = "239.74.163.7"
     run_dir = tmp / tag
     run_dir.mkdir()
@@ -220,6 +223,11 @@ def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: in
             subs.append(session.declare_subscriber(
                 f"gimbal/{GIMBAL}/events",
                 lambda s: events.append(json.loads(s.payload.to_string()))))
+        flooder = None
+        if flood:
+            flooder = Proc([sys.executable, "-m", "tests.reliability.flood", "--connect",
+                            ENDPOINT, "--key", f"gimbal/{GIMBAL}/goal", "--rate", "10000",
+                            "--duration", f"{seconds:g}"], f"{tag}-flood", run_dir)
         cpu0, t0 = cpu_s(svc.p.pid), time.monotonic()
         k0 = query_status(session).get("k", 0)
         sent = 0
@@ -233,6 +241,10 @@ def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: in
             time.sleep(max(0.0, (min(next_goal, end) if loaded else end) - time.monotonic()))
         status = query_status(session)
         cpu1, t1 = cpu_s(svc.p.pid), time.monotonic()
+        flood_out = None
+        if flooder is not None:
+            flooder.stop(timeout=10.0)
+            flood_out = flooder.lines[-1:] or None
         for s in subs:
             s.undeclare()
         rc, took = rig.stop()
@@ -242,7 +254,19 @@ def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: in
                 "cpu_per_cycle_us": (cpu1 - cpu0) / cycles * 1e6, "cycles_measured": cycles,
                 "goals_sent": sent, "goals_accepted": accepted,
                 "state_hz": len(states) / (t1 - t0) if loaded else None,
-                "exit_code": rc, "exit_s": took, "service_tail": svc.lines[-3:]}
+                "exit_code": rc, "exit_s": took, "service_tail": svc.lines[-3:],
+                "flood": flood_out}
+
+
+def transport_floor(cycles: int, priority: int) -> dict[str, Any]:
+    """udp_floor.py: the udp_multicast round trip between two processes, python-can only."""
+    r = subprocess.run([sys.executable, str(Path(__file__).with_name("udp_floor.py")),
+                        str(cycles), str(priority), "239.74.163.6"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60 + 3 * cycles * 1e-3)
+    if r.returncode != 0:
+        return {"error": f"udp_floor.py: exit {r.returncode}: {r.stderr.strip()[-300:]}"}
+    out: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
 
 
 def lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
@@ -284,12 +308,16 @@ def main(plan: dict[str, Any]) -> dict[str, Any]:
         tmp = Path(d)
         out["cyclictest"] = run_cyclictest(int(plan["main_s"] * 1000), plan["priority"]
                                            ).as_dict()
+        out["transport"] = transport_floor(int(plan["main_s"] * 1000), int(plan["priority"]))
         prio = int(plan["priority"])
         out["main"] = service_run(tmp, plan["main_s"], True, "main", prio)
         out["pairs"] = []
+        out["floods"] = []
         for i in range(plan["pairs"]):
             out["pairs"].append([service_run(tmp, plan["pair_s"], False, f"quiet{i}", prio),
                                  service_run(tmp, plan["pair_s"], True, f"loaded{i}", prio)])
+            out["floods"].append(service_run(tmp, plan["pair_s"], False, f"flood{i}", prio,
+                                             flood=True))
         out["lockstep"] = lockstep(tmp, plan["scenario"])
     return out
 

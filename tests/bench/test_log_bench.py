@@ -6,9 +6,11 @@ Budgets (issue [L]):
   (simulation over the embedded fieldbus: every cycle, every bus frame, /tf at 50 Hz), which
   is what the service writes per hour at 1 kHz.
 - The service with logging against without, in one benchmark run: wake-up lateness p99 within
-  10 %, 0 records dropped over 10 minutes at 1 kHz. The session (this file run as a script,
-  ``python test_log_bench.py PLAN.json``, inside one private network namespace, ``unshare -n``
-  as root so that SCHED_FIFO and mlockall are permitted): ``drive-emulator`` + ``gimbal-rt run``
+  10 % (+ 1 us, the histograms' resolution: with the spinning clock and the PM QoS hold p99 is
+  a few us, where 10 % is below one bin), 0 records dropped over 10 minutes at 1 kHz. The
+  session (this file run as a script, ``python test_log_bench.py PLAN.json``, inside one
+  private network namespace, ``unshare -n`` as root so that SCHED_FIFO and mlockall are
+  permitted): ``drive-emulator`` + ``gimbal-rt run``
   on udp_multicast, fresh processes per run, ``PAIRS`` pairs of runs of ``PAIR_S`` s with the
   log on and off, interleaved (on/off, then off/on: the VM's stalls and drifts fall on both
   settings), then one run of ``DROP_S`` s with the log on, whose dropped records are counted
@@ -218,10 +220,11 @@ def test_service_lateness_with_log_within_10_percent(log_vs_nolog: dict[str, Any
     assert not errors, errors
     on, off = _p99s(res, True), _p99s(res, False)
     med_on, med_off = statistics.median(on), statistics.median(off)
+    budget = LATENESS_RATIO * med_off + 1.0
     print(f"\nBENCH log_service lateness p99 median: log on {med_on:.1f} us {on}, off "
-          f"{med_off:.1f} us {off}: ratio {med_on / med_off:.3f} (budget {LATENESS_RATIO})",
-          flush=True)
-    assert med_on <= LATENESS_RATIO * med_off, (on, off)
+          f"{med_off:.1f} us {off}: ratio {med_on / max(med_off, 1.0):.3f} (budget "
+          f"{LATENESS_RATIO} x off + 1 us = {budget:.1f} us)", flush=True)
+    assert med_on <= budget, (on, off)
 
 
 def test_service_log_drops_nothing(log_vs_nolog: dict[str, Any]) -> None:

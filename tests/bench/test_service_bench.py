@@ -6,12 +6,16 @@ namespace, same priority (the service's configured one), same number of cycles.
 Budgets (issue [R]), the figures from the service's own ``status`` (docs/design.md "zenoh"):
 
 - main run, 60 s, loaded (a goal every 100 ms, ``state`` subscribed at 50 Hz): wake-up
-  lateness p99 <= 1.5 x cyclictest's p99; deadline misses <= cyclictest's wake-ups later than
-  500 us; compute per cycle (TPDOs in -> RPDOs out) median <= 150 us; SIGTERM -> exit 0 in 2 s;
+  lateness p99 <= 1.5 x cyclictest's p99; deadline misses (overruns, and a stall once, as
+  cyclictest counts a late wake-up once) <= cyclictest's wake-ups later than 500 us (printed
+  beside: the transport's own floor, udp_floor.py); compute per cycle (TPDOs in -> RPDOs out)
+  median <= 150 us; SIGTERM -> exit 0 in 2 s;
 - a goal every 100 ms and state at 50 Hz move lateness p99 by <= 10 % against a quiet run:
   quiet and loaded runs interleaved and repeated (fresh processes each), median of the loaded
   p99s <= 1.1 x median of the quiet p99s + 1 us (the histograms' resolution: the spinning clock
   keeps p99 at a few us, where 10 % is below one bin);
+- a flood of 10,000 goal puts/s (tests/reliability/flood.py, its own process; issue [D]) moves
+  lateness p99 by <= 20 % against the same quiet runs (+ 1 us), one flooded run per pair;
 - every run holds or moves the gimbal to its end (no quick stop) and takes >= 90 % of the goals;
 - ``sim --bus external`` in lockstep against a ``drive-emulator --scenario`` process: >= 3 x
   real time.
@@ -60,7 +64,7 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
     path.write_text(json.dumps(plan))
     r = subprocess.run(in_netns([sys.executable, str(SESSION), str(path)]), cwd=ROOT,
                        capture_output=True, text=True,
-                       timeout=300 + MAIN_S + 2 * PAIRS * PAIR_S + 10 * (1 + 2 * PAIRS))
+                       timeout=360 + 2 * MAIN_S + 3 * PAIRS * PAIR_S + 10 * (1 + 3 * PAIRS))
     lines = r.stdout.strip().splitlines()
     if r.returncode != 0 or not lines:
         pytest.fail(f"service bench session failed (exit {r.returncode}): "
@@ -89,7 +93,14 @@ def _print(res: dict[str, Any]) -> None:
     print(f"\n{'':<14}{'cycles':>8}{'p50 us':>9}{'p99 us':>9}{'max us':>10}{'misses':>8}")
     print(f"{'cyclictest':<14}{c['cycles']:>8}{c['p50_us']:>9.0f}{c['p99_us']:>9.0f}"
           f"{c['max_us']:>10.0f}{c['late']:>8}   (misses: wake-ups > 500 us)")
-    runs = [res["main"]] + [r for pair in res["pairs"] for r in pair]
+    f = res.get("transport", {})
+    if "error" in f:
+        print(f"{'udp floor':<14}error: {f['error']}")
+    elif f:
+        print(f"{'udp floor':<14}{f['cycles']:>8}{f['p50_us']:>9.0f}{f['p99_us']:>9.0f}"
+              f"{f['max_us']:>10.0f}{f['slow']:>8}   (round trip ping -> 3 frames, python-can "
+              f"only; misses: > {f['slow_us']} us, {f['lost']} lost)")
+    runs = [res["main"]] + [r for pair in res["pairs"] for r in pair] + res.get("floods", [])
     for run in runs:
         if "error" in run:
             print(f"{run['tag']:<14}error: {run['error']}")
@@ -109,7 +120,8 @@ def _print(res: dict[str, Any]) -> None:
 def test_bench_service_runs_without_a_stop(session: dict[str, Any]) -> None:
     """The figures below are a working loop's only if the service held or moved the gimbal the
     whole run (a quick stop leaves a loop with nothing to compute) and took the goals."""
-    runs = [session["main"]] + [r for pair in session["pairs"] for r in pair]
+    runs = ([session["main"]] + [r for pair in session["pairs"] for r in pair]
+            + session.get("floods", []))
     bad = []
     for run in runs:
         if "error" in run:
@@ -135,9 +147,18 @@ def test_bench_service_lateness_vs_cyclictest(session: dict[str, Any]) -> None:
 
 
 def test_bench_service_misses_vs_cyclictest(session: dict[str, Any]) -> None:
+    """Late cycles counted as cyclictest counts its late wake-ups: a cycle that overran its
+    period once each, a stall of the VM once (cyclictest, woken late, skips the periods it
+    missed and counts one wake-up; the service's ``misses`` also counts every cycle a stall
+    skipped, printed beside)."""
     t, c = _timing(session["main"]), session["cyclictest"]
-    check("service_deadline_misses", "count", t["misses"], c["late"], unit="",
-          note="cyclictest's wake-ups later than 500 us")
+    late = t["overruns"] + t["stalls"]
+    floor = session.get("transport", {})
+    check("service_deadline_misses", "count", late, c["late"], unit="",
+          note=f"cyclictest's wake-ups later than 500 us; service: {t['overruns']} overruns + "
+               f"{t['stalls']} stalls (which skipped {t['skipped']} cycles); the transport's "
+               f"own round trips over {floor.get('slow_us')} us in as many cycles: "
+               f"{floor.get('slow', floor.get('error'))}")
 
 
 def test_bench_service_compute_per_cycle(session: dict[str, Any]) -> None:
@@ -161,6 +182,17 @@ def test_bench_service_load_moves_lateness_little(session: dict[str, Any]) -> No
     q, ld = statistics.median(quiet), statistics.median(loaded)
     check("service_lateness_loaded_vs_quiet", "p99", ld, 1.1 * q + 1.0,
           note=f"1.1 x quiet p99 {q:.0f} us + 1 us; quiet {quiet}, loaded {loaded}")
+
+
+def test_bench_service_goal_flood_moves_lateness_little(session: dict[str, Any]) -> None:
+    """Issue [D]: a flood of 10,000 goal puts/s (its own process) moves lateness p99 by
+    <= 20 % against the quiet runs of the same session (+ 1 us, the histograms' resolution)."""
+    quiet = [_timing(q)["lateness_p99_us"] for q, _ in session["pairs"]]
+    flooded = [_timing(f)["lateness_p99_us"] for f in session["floods"]]
+    q, fl = statistics.median(quiet), statistics.median(flooded)
+    check("service_lateness_flood_vs_quiet", "p99", fl, 1.2 * q + 1.0,
+          note=f"1.2 x quiet p99 {q:.0f} us + 1 us; quiet {quiet}, flooded {flooded}; "
+               f"flood: {[f.get('flood') for f in session['floods']]}")
 
 
 def test_bench_sim_external_lockstep(session: dict[str, Any]) -> None:

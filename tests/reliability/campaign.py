@@ -112,6 +112,9 @@ LIVE = ("tpdo-drop", "tpdo-burst", "tpdo-corrupt", "drive-fault", "heartbeat-los
 BY_TEST = {"watchdog-hang": "tests/test_deploy_notify.py::"
                             "test_service_ready_then_watchdog_stops_when_its_cycle_hangs"}
 FLOOD_BUDGET = 1.20  # issue 12: a 10,000/s goal flood moves lateness p99 by <= 20 %
+#: ... + one 1 us histogram bin: with the spinning clock and the PM QoS hold p99 is a few us,
+#: where 20 % is below the figures' resolution.
+FLOOD_SLACK_US = 1.0
 
 
 def _netns_argv(argv: list[str]) -> list[str]:
@@ -208,11 +211,12 @@ def summarise(name: str, row: dict[str, Any], quiet: float | None) -> dict[str, 
             import statistics
 
             mq, mf = statistics.median(q), statistics.median(f_)
-            verdict = "within" if mf <= FLOOD_BUDGET * mq else "NOT within"
-            t = (f"median p99 quiet {mq:.0f} us, flood {mf:.0f} us ({mf / mq:.2f} x: "
-                 f"{verdict} the 20 % budget); " + t)
-            row["flood_ratio"] = round(mf / mq, 3)
-            row["flood_within_budget"] = mf <= FLOOD_BUDGET * mq
+            ok = mf <= FLOOD_BUDGET * mq + FLOOD_SLACK_US
+            verdict = "within" if ok else "NOT within"
+            t = (f"median p99 quiet {mq:.0f} us, flood {mf:.0f} us ({mf / max(mq, 1.0):.2f} x: "
+                 f"{verdict} the 20 % (+ 1 us) budget); " + t)
+            row["flood_ratio"] = round(mf / max(mq, 1.0), 3)
+            row["flood_within_budget"] = ok
         acc = (f"{row.get('coalesced', 0)} coalesced (superseded by a newer goal before "
                f"the planner, counted), {row.get('dropped', 0)} dropped beyond the inbox bound "
                f"(counted), {row.get('ring_overwritten', 0)} overwritten in zenoh's goal ring "
