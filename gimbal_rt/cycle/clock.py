@@ -321,29 +321,36 @@ class HelperGate:
     A thread that holds the GIL when the cycle wakes keeps the cycle waiting for up to a switch
     interval; woken in the cycle's ``idle`` it starts in the time left before the next
     deadline, but a burst of work (the events of a goal, echoed, encoded, published and
-    forwarded) can run into that deadline. :meth:`wait`, called before each unit of such work,
-    returns at once while the cycle's next wake-up (its deadline minus the clock's spin) is at
-    least ``need_s`` away, and otherwise sleeps until ``work_s`` after that wake-up, when the
-    cycle's bus wait and compute are normally done. It never waits while the clock does not
-    run or the cycle is behind by more than ``work_s`` (a stall, a start-up): it cannot block
-    a helper for long. ``next_cycle``: the index of the cycle due next (``Cycle.k``).
+    forwarded) can run into that deadline. :meth:`wait`, called before a batch of ``units``
+    such units of work, returns at once while the cycle's next wake-up (its deadline minus the
+    clock's spin) is at least ``units`` x ``need_s`` away (``units`` capped at ``max_units``),
+    and otherwise sleeps, once, until ``work_s`` after that wake-up, when the cycle's bus wait
+    and compute are normally done (the window left then, a period less ``work_s`` and the
+    spin, is what a batch gets). It never waits while the clock does not run or the cycle is
+    behind by more than ``work_s`` (a stall, a start-up), and never more than once a call: it
+    cannot block a helper for long. ``next_cycle``: the index of the cycle due next
+    (``Cycle.k``).
     """
 
     def __init__(self, clock: RealtimeClock, next_cycle: Callable[[], int],
-                 need_s: float = 300e-6, work_s: float = 600e-6) -> None:
+                 need_s: float = 200e-6, work_s: float = 600e-6, max_units: int = 3) -> None:
         self._clock = clock
         self._next = next_cycle
         self.need_ns = round(need_s * 1e9)
+        self.max_units = max_units
         self.work_ns = round(work_s * 1e9)
         #: Waits made so far (for the curious; not on any path that matters).
         self.waits = 0
 
-    def wait(self) -> None:
+    def wait(self, units: int = 1) -> None:
+        """Before ``units`` units of work (a batch of messages): room for all of them, up to
+        ``max_units`` (a larger backlog goes in one window: waiting a window per few messages
+        would let a flood's events outrun the helper)."""
         c = self._clock
         if not c.started:
             return
         room = (c.t0_ns + (self._next() + 1) * c.period_ns - c.spin_ns) - time.monotonic_ns()
-        if room >= self.need_ns:
+        if room >= self.need_ns * min(max(units, 1), self.max_units):
             return
         pause = room + self.work_ns
         if pause > 0:

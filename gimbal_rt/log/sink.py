@@ -132,8 +132,6 @@ class McapSink:
         try:
             while True:
                 item = self._events.get()
-                if self.gate is not None:  # once per batch (see ZenohIO._publisher)
-                    self.gate.wait()
                 batch = [item]
                 while item is not None:
                     try:
@@ -141,6 +139,8 @@ class McapSink:
                     except queue.Empty:
                         break
                     batch.append(item)
+                if self.gate is not None:  # once per batch, room for it (ZenohIO._publisher)
+                    self.gate.wait(len(batch))
                 for it in batch:
                     if it is None:
                         break

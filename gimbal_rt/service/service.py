@@ -320,8 +320,10 @@ class Service:
         watchdog.start()
         self._closing("watchdog", watchdog.stop)
 
-        # ---- run until told to stop
-        while not self._stop.wait(0.2):
+        # ---- run until told to stop (a signal's handler or the cycle's error sets _stop; the
+        # wait is interrupted by the signal at once: the timeout only bounds a lost wake-up,
+        # and each wake of this thread takes the GIL, so it is rare)
+        while not self._stop.wait(1.0):
             pass
         if self._cycle_error is not None:
             notifier.stopping("cycle failed")

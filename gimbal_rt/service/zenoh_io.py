@@ -303,6 +303,10 @@ class EventSink:
         q.append({"k": None, "t": None, "kind": kind, **data})
         self.wake.set()
 
+    def pending(self) -> int:
+        """Events waiting (any thread; a snapshot)."""
+        return len(self._q)
+
     def drain(self) -> list[dict[str, Any]]:
         out: list[dict[str, Any]] = []
         q = self._q
@@ -439,10 +443,10 @@ class ZenohIO:
         while not self._stop.is_set():
             wake.wait(2.0 * self._period)
             wake.clear()
-            # One gate check per batch, not per message: per message, a flood's events (two a
-            # cycle) outran the publisher and were dropped from its bounded queue.
+            # One gate check per batch, with room for the batch (its events and the state):
+            # a check per message let a flood's events outrun the publisher.
             if self.gate is not None:
-                self.gate.wait()
+                self.gate.wait(self._events.pending() + 1)
             try:
                 for msg in self._events.drain():
                     self._pub_events.put(_safe_dumps(msg))
