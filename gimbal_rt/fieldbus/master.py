@@ -189,15 +189,17 @@ class Cia402Master:
         self.load: BusLoad | None = None
         #: Called for every frame sent and received (the MCAP /can/frames channel); O(1).
         self.frame_tap: FrameTap | None = None
-        # Ids this master has sent: a frame with one of them coming back is the bus's echo of
-        # our own (udp_multicast delivers every frame to its sender too; SocketCAN does not),
-        # not traffic of the drives, and is not tapped (the log has it once, as sent).
-        self._sent_ids: set[int] = set()
         self._sync = can.Message(arbitration_id=SYNC, data=b"", is_extended_id=False)
         self._rpdo_st = struct.Struct("<Hi" if self.csp else "<Hh")
         self._rpdo = [can.Message(arbitration_id=(0x300 if self.csp else 0x200) + x,
                                   data=bytearray(self._rpdo_st.size), is_extended_id=False)
                       for x in cfg.nodes]
+        # The ids this master sends (NMT, SYNC, SDO requests, RPDOs): a frame with one of them
+        # coming back is the bus's echo of our own (udp_multicast delivers every frame to its
+        # sender too; SocketCAN does not), not the drives' traffic, and is not tapped (the log
+        # has it once, as sent).
+        self._own_ids = frozenset([NMT, SYNC, *(SDO_RX + x for x in cfg.nodes),
+                                   *(m.arbitration_id for m in self._rpdo)])
         self._tpdo1: dict[int, tuple[int, struct.Struct]] = {}
         self._tpdo2: dict[int, tuple[int, struct.Struct]] = {}
         self._tpdo3: dict[int, tuple[int, struct.Struct]] = {}
@@ -238,7 +240,6 @@ class Cia402Master:
 
     # ------------------------------------------------------------------ frames
     def _tx(self, msg: can.Message) -> None:
-        self._sent_ids.add(msg.arbitration_id)
         tap = self.frame_tap
         if tap is not None:
             tap(time.monotonic(), msg.arbitration_id, bytes(msg.data), False)
@@ -256,7 +257,7 @@ class Cia402Master:
         msg = self.bus.recv(timeout)
         if msg is not None:
             tap = self.frame_tap
-            if tap is not None and msg.arbitration_id not in self._sent_ids:
+            if tap is not None and msg.arbitration_id not in self._own_ids:
                 tap(time.monotonic(), msg.arbitration_id, bytes(msg.data), True)
         return msg
 

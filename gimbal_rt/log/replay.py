@@ -230,6 +230,14 @@ def _logged_requests(log: LogData) -> list[Any]:
     return out
 
 
+def _metadata_toml(md: dict[str, Any], key: str, path: Any) -> dict[str, Any]:
+    """The TOML text the log's metadata holds under ``key``, parsed (LogError naming it)."""
+    try:
+        return tomllib.loads(md[key])
+    except (KeyError, tomllib.TOMLDecodeError) as exc:
+        raise LogError(f"{path}: metadata {key} missing or malformed ({exc})") from None
+
+
 def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any]:
     """(CycleSpec, controller or None) of the run ``log`` describes; ``gains_path``: other gains
     (what-if). See the module docstring for what is refused."""
@@ -256,12 +264,8 @@ def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any
         from gimbal_rt.sim import runner
         from gimbal_rt.sim.scenario import scenario_from_dict
 
-        try:
-            data = tomllib.loads(md["scenario_toml"])
-        except (KeyError, tomllib.TOMLDecodeError) as exc:
-            raise LogError(f"{path}: metadata scenario_toml missing or malformed ({exc})") \
-                from None
-        sc = scenario_from_dict(data, md.get("scenario_path", "scenario"))
+        sc = scenario_from_dict(_metadata_toml(md, "scenario_toml", path),
+                                md.get("scenario_path", "scenario"))
         if sc.controller.ftc_open_loop:
             raise LogError(f"{path}: [ftc] open_loop closes the loop on fault-free sensors "
                            "that the log does not hold; cannot replay")
@@ -272,11 +276,7 @@ def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any
         from gimbal_rt.service.config import config_from_dict
         from gimbal_rt.service.service import build_spec
 
-        try:
-            data = tomllib.loads(md["service_toml"])
-        except (KeyError, tomllib.TOMLDecodeError) as exc:
-            raise LogError(f"{path}: metadata service_toml missing or malformed ({exc})") \
-                from None
+        data = _metadata_toml(md, "service_toml", path)
         src = md.get("service_path", "config")
         cfg = config_from_dict(data, src, Path(src).parent if src else None)
         spec = build_spec(cfg, gains)
