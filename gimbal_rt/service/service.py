@@ -320,10 +320,11 @@ class Service:
         watchdog.start()
         self._closing("watchdog", watchdog.stop)
 
-        # ---- run until told to stop (a signal's handler or the cycle's error sets _stop; the
-        # wait is interrupted by the signal at once: the timeout only bounds a lost wake-up,
-        # and each wake of this thread takes the GIL, so it is rare)
-        while not self._stop.wait(1.0):
+        # ---- run until told to stop (a signal's handler or the cycle's error sets _stop). The
+        # timeout is the signal's latency: Python runs a handler on this thread only, and a
+        # signal the kernel delivers to another thread does not interrupt this wait (tried at
+        # 1 s: the watchdog-hang hook of tests/test_deploy_notify.py then came up to 1 s late)
+        while not self._stop.wait(0.2):
             pass
         if self._cycle_error is not None:
             notifier.stopping("cycle failed")
