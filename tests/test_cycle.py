@@ -608,6 +608,53 @@ def test_realtime_clock_holds_the_pm_qos_latency_while_running_and_gives_it_back
         RealtimeClock(1e-3, cpu_dma_latency_us=-5)
 
 
+def test_quiet_phase_puts_the_deadlines_where_no_interrupt_straddles_them() -> None:
+    """Interrupts starting at 0-15 us and at 500 us of every 1 ms period (a tick, a second
+    source): 10 us bins, a 120 us window before the deadline. By hand: the windows holding no
+    gap end at bins 13..49 (deadlines 140..500 us) and 62..99 (630..1000 us); the longer run's
+    middle, bin 81, is the deadline at 820 us."""
+    from gimbal_rt.cycle.clock import quiet_phase
+
+    period = 1_000_000
+    gaps = [k * period + off for k in range(50) for off in (3_000, 15_000, 500_000)]
+    phase = quiet_phase(gaps, period)
+    assert phase == 820_000
+    assert not any(0 <= (phase - g) % period <= 120_000 for g in gaps)
+    assert quiet_phase([], period) is None  # nothing seen: the deadlines stay where they fall
+
+
+def test_realtime_clock_keeps_its_deadlines_at_the_phase_it_chose() -> None:
+    """At start, after a re-anchoring and after a stall, every deadline is at the phase the
+    start-up spin chose (when it saw interrupts; else anywhere) and at least one period on."""
+    clock = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None)
+    clock.start()
+    try:
+        ph, p = clock.phase_ns, clock.period_ns
+        t = time.monotonic_ns()
+        phases = [clock.deadline_ns(0) % p]
+        assert clock.deadline_ns(0) - t <= 2 * p
+        clock.reanchor(7)
+        t = time.monotonic_ns()
+        due = clock.deadline_ns(7)
+        phases.append(due % p)
+        assert 0 < due - t <= 2 * p
+        clock.wait(7)
+        time.sleep(0.02)  # a stall of ten periods
+        clock.wait(8)
+        assert clock.stalled >= 5
+        after = clock.deadline_ns(9)
+        phases.append(after % p)
+        assert 0 < after - time.monotonic_ns() <= 2 * p
+        if ph is not None:
+            assert set(phases) == {ph}
+    finally:
+        clock.stop()
+    unaligned = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None, align=False)
+    unaligned.start()
+    unaligned.stop()
+    assert unaligned.phase_ns is None
+
+
 def test_sinks_idle_is_called_once_per_cycle_after_the_row() -> None:
     """Sinks hand over to their threads in ``idle`` (after the cycle's work), never in the
     middle of it: the order of the calls the cycle makes."""

@@ -235,21 +235,24 @@ def test_an_attached_source_is_pulled_a_bounded_number_per_cycle() -> None:
     c.run(20)
     ring = _Ring([json.dumps(_goal(i, arrive=1.0)).encode() for i in range(10)])
     inbox.attach(ring.poll, _parse, per_cycle=4)
+    every = round(REPLACE_EVERY_S / DT)
     k0 = c.k
     c.step()
     assert len(ring.payloads) == 6 and ring.polls == 4  # 4 pulled, not more
-    c.step()
-    c.step()  # 4 + 4 + 2, then empty: 3 cycles
-    assert ring.payloads == [] and inbox.counts()["pulled"] == 10
+    c.step()  # 4 more, coalesced into one replacing goal (g7) that the pace holds back
+    assert len(ring.payloads) == 2 and ring.polls == 8
+    while c.k < k0 + every:
+        c.step()
+    assert ring.polls == 8  # nothing pulled while it is held: it would only coalesce
+    c.step()  # due: the last two, then empty
+    assert ring.payloads == [] and ring.polls == 11 and inbox.counts()["pulled"] == 10
     c.step()  # an empty source costs one poll a cycle, nothing else
-    assert ring.polls == 4 + 4 + 3 + 1
+    assert ring.polls == 12
     # ticketless replacing goals coalesce as put's do, and one is planned every 20 ms at
     # most (REPLACE_EVERY_S): the first at once, then the newest of those behind it
-    while c.k < k0 + 21:
-        c.step()
     acc = [e for e in ev.events if e.kind == "goal_accepted" and e.k >= k0]
     assert [e.data["id"] for e in acc] == ["g3", "g9"]
-    assert [e.k for e in acc] == [k0, k0 + round(REPLACE_EVERY_S / DT)]
+    assert [e.k for e in acc] == [k0, k0 + every]
     assert inbox.counts()["superseded"] == 8 and inbox.counts()["put"] == 1 + 10
     inbox.detach()
     polls = ring.polls

@@ -75,6 +75,7 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     assert cfg.planner_table == {"blend_s": 0.5}
     assert cfg.realtime.priority is None and cfg.realtime.cpu == 1
     assert cfg.realtime.cpu_dma_latency_us == 0  # as cyclictest holds it
+    assert cfg.realtime.align is True
     assert cfg.state_every == 50  # 10 Hz at 500 Hz
 
 
@@ -109,6 +110,7 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     ("[log]\nenable = true", "log.enable: unknown key"),
     ("[realtime]\npriority = 120", "realtime.priority: expected 0..99"),
     ("[realtime]\ncpu_dma_latency_us = -2", "realtime.cpu_dma_latency_us: expected -1.."),
+    ("[realtime]\nalign = 'yes'", "realtime.align: expected true or false"),
     ("[realtime]\ncpu_dma_latency_us = 'low'", "realtime.cpu_dma_latency_us: expected an int"),
     ("[fieldbus]\nperiod = 0.5", "fieldbus.period: expected"),
     ("[rates]\nstate_hz = 900\n[fieldbus]\nperiod = 0.002", "rates.state_hz: 900 Hz is faster"),

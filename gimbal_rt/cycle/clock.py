@@ -21,6 +21,19 @@ publisher thread holding the GIL when the cycle wakes keeps it for up to one int
 interval bounds that delay; :class:`HelperGate` keeps the helpers' bursts out of the wake-up);
 all of it restored by ``stop``.
 
+Phase: an interrupt that lands on the cycle's CPU while it spins holds the spin up by its
+length (on this VM 20-80 us a time: a VM exit, measured with the spin loop's gaps and the thread's
+context-switch counts: no switch, so neither the GIL nor another thread), and the cycle is late
+by that much when the interrupt straddles its deadline. The kernel's scheduler tick (HZ 250:
+every 4 ms, at the same phase of CLOCK_MONOTONIC on every CPU) is the most frequent and sits at
+a fixed phase: with deadlines at a phase it straddles, one cycle in four was late (quiet runs
+0.1-8 % late cycles, p99 1 us or 50-85 us, depending only on where ``start`` happened to put
+the deadlines). So ``start`` (``align``, default on) spins ``ALIGN_S`` on the cycle's CPU first,
+histograms where the gaps start modulo the period, and puts the deadlines at the phase whose
+``ALIGN_BEFORE_S`` before it saw the fewest (every anchoring and re-anchoring keeps that phase:
+the first cycle comes up to one period later). A machine without periodic interrupts there
+(nothing seen): the deadlines stay where they fall.
+
 Re-anchoring: :meth:`RealtimeClock.reanchor` makes a given cycle due one period from now (the
 cycle calls it when it starts running and after a blocking ``hardware.enable()``); a wake-up
 more than ``stall_periods`` periods late (default one) is a stall: the clock re-anchors itself
@@ -44,7 +57,7 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 __all__ = ["Clock", "HelperGate", "LockstepClock", "RealtimeClock", "TimingStats",
-           "HIST_BINS_US"]
+           "HIST_BINS_US", "quiet_phase", "spin_gaps"]
 
 #: Histogram bins: 1 us wide from 0 to HIST_BINS_US us; longer values go to an overflow bin
 #: (their maximum is kept exactly).
@@ -52,6 +65,14 @@ HIST_BINS_US = 20000
 
 #: GIL switch interval while a RealtimeClock runs (s); CPython's default is 5 ms.
 SWITCH_INTERVAL = 2e-4
+
+#: How long ``start`` spins to find where the periodic interrupts fall (s), the gap in the spin
+#: taken for an interrupt (ns), the bins of the histogram (ns), and how long before a deadline
+#: an interrupt may start and still straddle it (s: the longest gaps seen are ~80 us).
+ALIGN_S = 0.2
+ALIGN_GAP_NS = 5_000
+ALIGN_BIN_NS = 10_000
+ALIGN_BEFORE_S = 120e-6
 
 #: The PM QoS CPU wake-up latency request (Documentation/power/pm_qos_interface.rst).
 PM_QOS_PATH = "/dev/cpu_dma_latency"
@@ -130,7 +151,9 @@ class RealtimeClock:
     ``warn``: where the one warning about what could not be had goes (default warnings.warn);
     ``stall_periods``: a wake-up later than this many periods re-anchors the deadlines (see
     the module docstring); ``switch_interval``: s, the GIL switch interval while running
-    (None: leave it). Cycle 0 is due one period after :meth:`start`.
+    (None: leave it); ``align``: put the deadlines where the periodic interrupts are not (the
+    module docstring; ``phase_ns`` is then the chosen phase modulo the period, None: none
+    seen). Cycle 0 is due one to two periods after :meth:`start`.
     """
 
     timed = True
@@ -140,7 +163,7 @@ class RealtimeClock:
                  lock_memory: bool = True, spin_s: float = 200e-6,
                  warn: Callable[[str], None] | None = None, stall_periods: int = 1,
                  switch_interval: float | None = SWITCH_INTERVAL,
-                 cpu_dma_latency_us: int | None = None) -> None:
+                 cpu_dma_latency_us: int | None = None, align: bool = True) -> None:
         if not (period > 0.0) or period > 10.0:
             raise ValueError(f"clock period: expected (0, 10] s, got {period!r}")
         if priority is not None and not 1 <= priority <= 99:
@@ -167,6 +190,8 @@ class RealtimeClock:
         self.spin_ns = round(spin_s * 1e9)
         self.stall_ns = stall_periods * self.period_ns
         self.stalled = 0
+        self.align = align
+        self.phase_ns: int | None = None
         self._warn = warn if warn is not None else self._warnings_warn
         self.t0_ns = 0
         self.started = False
@@ -239,8 +264,15 @@ class RealtimeClock:
             old_si = sys.getswitchinterval()
             sys.setswitchinterval(self.switch_interval)
             self._restore.append(lambda: sys.setswitchinterval(old_si))
-        self.t0_ns = time.monotonic_ns()
+        self.phase_ns = quiet_phase(spin_gaps(ALIGN_S), self.period_ns) if self.align else None
+        self.t0_ns = self._aligned(time.monotonic_ns() + self.period_ns) - self.period_ns
         self.started = True
+
+    def _aligned(self, due_ns: int) -> int:
+        """``due_ns``, or the first time after it at the chosen phase."""
+        if self.phase_ns is None:
+            return due_ns
+        return due_ns + (self.phase_ns - due_ns) % self.period_ns
 
     def _hold_pm_qos(self, us: int) -> None:
         """Hold the PM QoS CPU latency request at ``us`` until :meth:`stop` (the kernel keeps
@@ -280,8 +312,9 @@ class RealtimeClock:
         return time.monotonic_ns()
 
     def reanchor(self, k: int) -> None:
-        """Cycle ``k`` is due one period from now (after a start-up, an enable, a stall)."""
-        self.t0_ns = time.monotonic_ns() - k * self.period_ns
+        """Cycle ``k`` is due one period from now (after a start-up, an enable, a stall), or
+        up to one more, at the chosen phase."""
+        self.t0_ns = self._aligned(time.monotonic_ns() + self.period_ns) - (k + 1) * self.period_ns
 
     def wait(self, k: int) -> float:
         """Sleep, then spin, until cycle ``k`` is due; the wake-up lateness in s (>= 0)."""
@@ -308,10 +341,55 @@ class RealtimeClock:
             # A stall: the skipped cycles are counted once (by the cycle, from ``stalled``);
             # cycle k runs now and the deadlines go on from here.
             self.stalled = late // self.period_ns
-            self.t0_ns = now - (k + 1) * self.period_ns
+            self.t0_ns = self._aligned(now + self.period_ns) - (k + 2) * self.period_ns
         elif self.stalled:
             self.stalled = 0
         return late * 1e-9
+
+
+def spin_gaps(seconds: float, gap_ns: int = ALIGN_GAP_NS) -> list[int]:
+    """Spin for ``seconds`` reading CLOCK_MONOTONIC; the times (ns) at which a read came more
+    than ``gap_ns`` after the one before: where something took the CPU (an interrupt)."""
+    mono = time.monotonic_ns
+    out: list[int] = []
+    prev = mono()
+    end = prev + round(seconds * 1e9)
+    while prev < end:
+        now = mono()
+        if now - prev > gap_ns:
+            out.append(prev)
+        prev = now
+    return out
+
+
+def quiet_phase(gaps: list[int], period_ns: int, bin_ns: int = ALIGN_BIN_NS,
+                before_s: float = ALIGN_BEFORE_S) -> int | None:
+    """The phase (ns modulo ``period_ns``) for deadlines that the interrupts starting at
+    ``gaps`` straddle least: the end of the ``before_s`` window (bins of ``bin_ns``, circular)
+    in which the fewest gaps started, its middle when several windows tie (None: no gaps)."""
+    if not gaps:
+        return None
+    n = max(1, period_ns // bin_ns)
+    hist = [0] * n
+    for t in gaps:
+        hist[(t % period_ns) * n // period_ns] += 1
+    w = max(1, round(before_s * 1e9 / bin_ns))
+    # counts of the window ending at bin j (the deadline at the end of bin j)
+    win = [sum(hist[(j - i) % n] for i in range(w)) for j in range(n)]
+    best = min(win)
+    # the longest run of best windows (circular); its middle
+    run_start, run_len, best_start, best_len = 0, 0, 0, 0
+    for j in range(2 * n):
+        if win[j % n] == best:
+            if run_len == 0:
+                run_start = j
+            run_len += 1
+            if run_len > best_len:
+                best_start, best_len = run_start, min(run_len, n)
+        else:
+            run_len = 0
+    j = (best_start + best_len // 2) % n
+    return ((j + 1) * period_ns) // n % period_ns
 
 
 class HelperGate:

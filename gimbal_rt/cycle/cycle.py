@@ -468,12 +468,14 @@ class Cycle:
         behind the first waits for the next cycle, and so does what is behind it (order kept).
         An attached source (the zenoh ``goal`` ring) is pulled first: at most
         ``inbox.source_per_cycle`` payloads, parsed here; a malformed one is refused with a
-        ``goal_refused`` event (field ``payload``)."""
+        ``goal_refused`` event (field ``payload``). Not while a replacing goal is held back
+        by the pace: what the source brings would only coalesce into it (it waits in the
+        source's ring meanwhile, whose overflow keeps the newest)."""
         inbox = self.inbox
-        if inbox.source is not None:
+        replacing = k >= self._next_replace_k  # paced: see gimbal_rt.cycle.inbox
+        if inbox.source is not None and (replacing or not inbox.replace_pending):
             inbox.pull()
         goals = True
-        replacing = k >= self._next_replace_k  # paced: see gimbal_rt.cycle.inbox
         for _ in range(inbox.per_cycle):
             entry = inbox.take_entry(goals, replacing)
             if entry is None:

@@ -24,8 +24,12 @@ Under load (a goal flood):
 - pace: the cycle takes a ticketless replacing goal at most every ``REPLACE_EVERY_S`` (20 ms;
   :meth:`take_entry` ``replacing``), holding it at the head meanwhile, where the puts behind it
   coalesce into it: a stream of puts (a joystick, a flood) is planned at 50 Hz at most, its
-  newest goal always, and what stays of a flood's cost in the cycle is the parsing of the
-  payloads it pulls. Goals with a ticket, queued goals and commands are not paced;
+  newest goal always. Goals with a ticket, queued goals and commands are not paced. While it
+  holds such a goal (:attr:`GoalInbox.replace_pending`) the cycle pulls nothing from the source
+  (the puts behind would only coalesce into it): under a flood it parses payloads in two
+  cycles of every 20 (taking one, then the next one to hold), not in every cycle (measured:
+  four payloads a cycle moved compute p50 from 75 to 130 us). What a polled put behind the held
+  goal asks for (a queued goal, a malformed payload to refuse) waits until it is taken;
 - ``counts()``: these counters (the cycle puts them in its status and reports them as one
   aggregated event per second at most).
 
@@ -147,6 +151,11 @@ class GoalInbox:
             raise ValueError(f"inbox: source per_cycle must be >= 1, got {per_cycle}")
         self.source_per_cycle = per_cycle
         self.source = (poll, parse)
+
+    @property
+    def replace_pending(self) -> bool:
+        """A ticketless replacing goal waits (held by the cycle's pace, or not yet taken)."""
+        return self._replace is not None
 
     def detach(self) -> None:
         """No source any more (its owner closes it)."""

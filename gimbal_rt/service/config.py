@@ -23,7 +23,9 @@ Sections (all optional; the defaults are those of the shipped file):
 - ``[log]``: ``enabled``, ``directory``, ``rotate_mb``, ``rotate_s``;
 - ``[realtime]``: ``priority`` (SCHED_FIFO 1..99, 0: none), ``cpu`` (-1: any),
   ``lock_memory``, ``cpu_dma_latency_us`` (the PM QoS wake-up latency held while running, as
-  cyclictest does: 0 keeps the CPUs out of idle states that are slow to leave; -1: leave it);
+  cyclictest does: 0 keeps the CPUs out of idle states that are slow to leave; -1: leave it),
+  ``align`` (deadlines at the phase the kernel's periodic interrupts leave alone, found at
+  start: gimbal_rt.cycle.clock; true);
 - ``[fieldbus]``: ``period`` (s between SYNCs), ``heartbeat_ms``, ``timeout``,
   ``sync_watchdog`` (the drives fault when SYNCs stop: true), ``tpdo_timeout`` (s a cycle
   waits for its TPDO1s; default half a period), ``rpdo_deadline_ms`` (the drives fault when
@@ -104,6 +106,7 @@ class RealtimeSection:
     cpu: int | None = None  # pin the cycle's thread to this CPU; None: any
     lock_memory: bool = True
     cpu_dma_latency_us: int | None = 0  # PM QoS held while running; None: leave it
+    align: bool = True  # deadlines away from the periodic interrupts (gimbal_rt.cycle.clock)
 
 
 @dataclass(frozen=True)
@@ -353,13 +356,15 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
                      rotate_mb=c.num(t, "rotate_mb", "log", ld.rotate_mb, 1.0, 1e6),
                      rotate_s=c.num(t, "rotate_s", "log", ld.rotate_s, 1.0, 1e7))
 
-    t = c.table(data, "realtime", ("priority", "cpu", "lock_memory", "cpu_dma_latency_us"))
+    t = c.table(data, "realtime", ("priority", "cpu", "lock_memory", "cpu_dma_latency_us",
+                                   "align"))
     prio = c.int_(t, "priority", "realtime", 80, 0, 99)
     cpu = c.int_(t, "cpu", "realtime", -1, -1, 1023)
     dma = c.int_(t, "cpu_dma_latency_us", "realtime", 0, -1, 2_000_000_000)
     realtime = RealtimeSection(priority=prio or None, cpu=None if cpu < 0 else cpu,
                                lock_memory=c.flag(t, "lock_memory", "realtime", True),
-                               cpu_dma_latency_us=None if dma < 0 else dma)
+                               cpu_dma_latency_us=None if dma < 0 else dma,
+                               align=c.flag(t, "align", "realtime", True))
 
     return ServiceConfig(id=gid, bus=bus, zenoh=zcfg, state_hz=state_hz,
                          torque_limit=torque_limit, health=health, controller=controller,

@@ -251,7 +251,7 @@ class Service:
         clock = RealtimeClock(cfg.fieldbus.period, priority=cfg.realtime.priority,
                               cpu=cfg.realtime.cpu, lock_memory=cfg.realtime.lock_memory,
                               cpu_dma_latency_us=cfg.realtime.cpu_dma_latency_us,
-                              warn=self._warn)
+                              align=cfg.realtime.align, warn=self._warn)
         cycle = Cycle(spec, hardware, clock, sinks, inbox)
 
         def context() -> dict[str, Any]:

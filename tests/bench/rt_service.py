@@ -14,10 +14,20 @@ settings interleaved and repeated):
 2. the main run: drive-emulator + ``gimbal-rt run`` on udp_multicast for ``main_s``, loaded
    (a goal every 100 ms, a subscriber to ``state`` at 50 Hz and to ``events``); the service's
    own ``status`` timing at the end, its process CPU time, SIGTERM and its exit code;
-3. ``pairs`` x (quiet run, loaded run, flooded run: 10,000 goal puts/s from
-   tests/reliability/flood.py) of ``pair_s`` each, fresh processes each time;
+3. the windows run: one drive-emulator + ``gimbal-rt run`` whose ``rounds`` x 3 windows of
+   ``window_s`` each are quiet, loaded (as the main run) or flooded (10,000 goal puts/s from
+   tests/reliability/flood.py, its own process started once, ``--gate``), the order rotated
+   each round; every cycle's lateness read back from the service's MCAP log (``/gimbal/cycle``,
+   plain mcap + json) by the window's cycle numbers (``status`` ``k`` at its edges), the first
+   ``SETTLE_S`` of each window left out;
 4. ``gimbal-rt sim SCENARIO --bus external`` in lockstep against ``drive-emulator
    --scenario SCENARIO``: the summary's real-time factor.
+
+Why windows in one run, not runs of their own: runs of their own differed in where their
+deadlines fell against the kernel's tick (gimbal_rt.cycle.clock "Phase": quiet runs had 0.1 to
+14 % late cycles before the clock chose its phase) and in the host's load, which drifts over
+minutes; windows of a few seconds in one run, rotated and pooled, share both, so what differs
+between the settings is the setting.
 """
 
 from __future__ import annotations
@@ -45,6 +55,8 @@ READY_S = 30.0  # s for `gimbal-rt run` to print its ready line
 TERM_S = 5.0  # s for it to exit after SIGTERM (its budget is 2 s, issue [R]; measured here)
 GOALS = ({"target": [1.0, 1.0, 0.5], "tilt": 0.1, "arrive": 1.0},
          {"target": [1.0, -0.5, 0.2], "tilt": -0.1, "arrive": 1.0})
+SETTLE_S = 0.5  # s at the start of a window not counted (the last window's backlog drains)
+SETTINGS = ("quiet", "loaded", "flood")
 
 
 def _emulator(priority: int) -> list[str]:
@@ -107,12 +119,12 @@ def cpu_s(pid: int) -> float:
 class Proc:
     """A child process whose stdout lines are collected by a thread (so it never blocks)."""
 
-    def __init__(self, argv: list[str], name: str, log_dir: Path) -> None:
+    def __init__(self, argv: list[str], name: str, log_dir: Path, stdin: bool = False) -> None:
         self.name = name
         self.err_path = log_dir / f"{name}.stderr"
         self._err = open(self.err_path, "w")  # closed in stop()
         self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, text=True,
-                                  cwd=ROOT)
+                                  cwd=ROOT, stdin=subprocess.PIPE if stdin else None)
         self.lines: list[str] = []
         self._ready = threading.Event()
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -124,6 +136,18 @@ class Proc:
             self.lines.append(line.rstrip("\n"))
             if line.startswith("ready"):
                 self._ready.set()
+
+    def wait_line(self, word: str, after: int, timeout: float = 10.0) -> None:
+        """Until a line ``word`` comes after the first ``after`` lines."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if word in self.lines[after:]:
+                return
+            if self.p.poll() is not None:
+                break
+            time.sleep(0.01)
+        raise RuntimeError(f"{self.name}: no {word!r} line within {timeout:g} s: stderr: "
+                           f"{self.stderr_tail()}")
 
     def wait_ready(self, timeout: float) -> None:
         end = time.monotonic() + timeout
@@ -138,6 +162,25 @@ class Proc:
                 else f"still not ready after {timeout:g} s,")
         raise RuntimeError(f"{self.name} {what} its ready line: stderr: {self.stderr_tail()}; "
                            f"stdout: {out}")
+
+    def say(self, line: str) -> None:
+        """A line to its stdin (``stdin=True``)."""
+        assert self.p.stdin is not None
+        self.p.stdin.write(line + "\n")
+        self.p.stdin.flush()
+
+    def finish(self, timeout: float = TERM_S) -> tuple[int | None, float]:
+        """End of its input, then as :meth:`stop` once it has exited or ``timeout`` passed."""
+        if self.p.stdin is not None and not self.p.stdin.closed:
+            try:
+                self.p.stdin.close()
+            except OSError:
+                pass  # it exited already
+        try:
+            self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+        return self.stop()
 
     def stderr_tail(self) -> str:
         self._err.flush()
@@ -194,19 +237,56 @@ def service_config(tmp: Path, channel: str, priority: int) -> Path:
     return path
 
 
-def service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: int,
-                flood: bool = False) -> dict[str, Any]:
-    """drive-emulator + `gimbal-rt run` for ``seconds`` after ready, quiet or loaded, or
-    flooded (tests/reliability/flood.py, its own process: 10,000 goal puts/s); what went wrong
+class Load:
+    """The main run's load, switched on and off: a goal every 100 ms (each replacing the last)
+    and subscribers to ``state`` and ``events``; what it saw, counted."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.states = 0
+        self.events: list[dict[str, Any]] = []
+        self.sent = 0
+        self.seconds = 0.0
+
+    def _state(self, _s: zenoh.Sample) -> None:
+        self.states += 1
+
+    def _event(self, s: zenoh.Sample) -> None:
+        self.events.append(json.loads(s.payload.to_string()))
+
+    def run(self, seconds: float) -> None:
+        """The load for ``seconds``, subscribers declared for as long."""
+        subs = [self.session.declare_subscriber(f"gimbal/{GIMBAL}/state", self._state),
+                self.session.declare_subscriber(f"gimbal/{GIMBAL}/events", self._event)]
+        t0 = next_goal = time.monotonic()
+        end = t0 + seconds
+        while (now := time.monotonic()) < end:
+            if now >= next_goal:
+                self.session.put(f"gimbal/{GIMBAL}/goal", json.dumps(GOALS[self.sent % 2]))
+                self.sent += 1
+                next_goal += 0.1
+            time.sleep(max(0.0, min(next_goal, end) - time.monotonic()))
+        for sub in subs:
+            sub.undeclare()
+        self.seconds += time.monotonic() - t0
+
+    def figures(self) -> dict[str, Any]:
+        accepted = sum(1 for e in self.events if e.get("kind") == "goal_accepted"
+                       and not str(e.get("id")).startswith("flood-"))
+        return {"goals_sent": self.sent, "goals_accepted": accepted,
+                "state_hz": self.states / self.seconds if self.seconds else None}
+
+
+def service_run(tmp: Path, seconds: float, tag: str, priority: int) -> dict[str, Any]:
+    """drive-emulator + `gimbal-rt run`, loaded for ``seconds`` after ready; what went wrong
     as ``error`` (the rest of the session goes on)."""
     try:
-        return _service_run(tmp, seconds, loaded, tag, priority, flood)
+        return _service_run(tmp, seconds, tag, priority)
     except Exception as exc:
-        return {"tag": tag, "loaded": loaded, "error": f"{type(exc).__name__}: {exc}"}
+        return {"tag": tag, "loaded": True, "error": f"{type(exc).__name__}: {exc}"}
 
 
-def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: int,
-                 flood: bool = False) -> dict[str, Any]:
+def _service_run(tmp: Path, seconds: float, tag: str, priority: int) -> dict[str, Any]:
     channel = "239.74.163.7"
     run_dir = tmp / tag
     run_dir.mkdir()
@@ -214,48 +294,94 @@ def _service_run(tmp: Path, seconds: float, loaded: bool, tag: str, priority: in
     with service_rig(run_dir, tag, channel, config, priority - 1) as rig:
         session, svc = rig.session, rig.svc
         assert session is not None
-        states: list[float] = []
-        events: list[dict[str, Any]] = []
-        subs = []
-        if loaded:
-            subs.append(session.declare_subscriber(
-                f"gimbal/{GIMBAL}/state", lambda s: states.append(time.monotonic())))
-            subs.append(session.declare_subscriber(
-                f"gimbal/{GIMBAL}/events",
-                lambda s: events.append(json.loads(s.payload.to_string()))))
-        flooder = None
-        if flood:
-            flooder = Proc([sys.executable, "-m", "tests.reliability.flood", "--connect",
-                            ENDPOINT, "--key", f"gimbal/{GIMBAL}/goal", "--rate", "10000",
-                            "--duration", f"{seconds:g}"], f"{tag}-flood", run_dir)
+        load = Load(session)
         cpu0, t0 = cpu_s(svc.p.pid), time.monotonic()
         k0 = query_status(session).get("k", 0)
-        sent = 0
-        end = next_goal = t0
-        end += seconds
-        while (now := time.monotonic()) < end:
-            if loaded and now >= next_goal:  # a goal every 100 ms, each replacing the last
-                session.put(f"gimbal/{GIMBAL}/goal", json.dumps(GOALS[sent % 2]))
-                sent += 1
-                next_goal += 0.1
-            time.sleep(max(0.0, (min(next_goal, end) if loaded else end) - time.monotonic()))
+        load.run(seconds)
         status = query_status(session)
         cpu1, t1 = cpu_s(svc.p.pid), time.monotonic()
-        flood_out = None
-        if flooder is not None:
-            flooder.stop(timeout=10.0)
-            flood_out = flooder.lines[-1:] or None
-        for s in subs:
-            s.undeclare()
         rc, took = rig.stop()
         cycles = max(1, int(status.get("k", 0)) - int(k0))
-        accepted = sum(1 for e in events if e.get("kind") == "goal_accepted")
-        return {"tag": tag, "loaded": loaded, "seconds": t1 - t0, "status": status,
+        return {"tag": tag, "loaded": True, "seconds": t1 - t0, "status": status,
                 "cpu_per_cycle_us": (cpu1 - cpu0) / cycles * 1e6, "cycles_measured": cycles,
-                "goals_sent": sent, "goals_accepted": accepted,
-                "state_hz": len(states) / (t1 - t0) if loaded else None,
-                "exit_code": rc, "exit_s": took, "service_tail": svc.lines[-3:],
-                "flood": flood_out}
+                **load.figures(), "exit_code": rc, "exit_s": took,
+                "service_tail": svc.lines[-3:]}
+
+
+def windows_run(tmp: Path, rounds: int, window_s: float, priority: int) -> dict[str, Any]:
+    """The windows run (module docstring, 3.); what went wrong as ``error``."""
+    try:
+        return _windows_run(tmp, rounds, window_s, priority)
+    except Exception as exc:
+        return {"tag": "windows", "error": f"{type(exc).__name__}: {exc}"}
+
+
+def _windows_run(tmp: Path, rounds: int, window_s: float, priority: int) -> dict[str, Any]:
+    channel = "239.74.163.5"
+    run_dir = tmp / "windows"
+    run_dir.mkdir()
+    config = service_config(run_dir, channel, priority)
+    windows: list[dict[str, Any]] = []
+    with service_rig(run_dir, "windows", channel, config, priority - 1) as rig:
+        session = rig.session
+        assert session is not None
+        load = Load(session)
+        flooder = Proc([sys.executable, "-m", "tests.reliability.flood", "--connect",
+                        ENDPOINT, "--key", f"gimbal/{GIMBAL}/goal", "--rate", "10000",
+                        "--duration", "3600", "--gate"], "windows-flood", run_dir,
+                       stdin=True)
+        try:
+            flooder.wait_line("off", 0)  # its session is open, the gate read
+            for r in range(rounds):
+                for i in range(len(SETTINGS)):
+                    name = SETTINGS[(i + r) % len(SETTINGS)]
+                    if name == "flood":
+                        n = len(flooder.lines)
+                        flooder.say("on")
+                        flooder.wait_line("on", n)
+                    time.sleep(SETTLE_S)
+                    k0 = query_status(session)["k"]
+                    if name == "loaded":
+                        load.run(window_s)
+                    else:
+                        time.sleep(window_s)
+                    k1 = query_status(session)["k"]
+                    if name == "flood":
+                        n = len(flooder.lines)
+                        flooder.say("off")
+                        flooder.wait_line("off", n)
+                    windows.append({"name": name, "round": r, "k0": k0, "k1": k1})
+            status = query_status(session)
+        finally:
+            flooder.finish()
+        rc, took = rig.stop()
+    lateness = _log_lateness(run_dir / "log", windows)
+    return {"tag": "windows", "loaded": False, "status": status, "windows": windows,
+            "lateness_us": lateness, **load.figures(),
+            "flood": flooder.lines[-1:] or None, "exit_code": rc, "exit_s": took}
+
+
+def _log_lateness(folder: Path, windows: list[dict[str, Any]]) -> dict[str, list[float]]:
+    """Every logged cycle's ``lateness_us`` inside the windows, pooled per setting; each window
+    gets the number of its cycles the log holds (``logged``; a writer that fell behind drops
+    rows, counted in the log's own ``log_dropped`` events)."""
+    from mcap.reader import make_reader
+
+    where: dict[int, dict[str, Any]] = {}
+    for w in windows:
+        w["logged"] = 0
+        for k in range(int(w["k0"]), int(w["k1"])):
+            where[k] = w
+    pooled: dict[str, list[float]] = {name: [] for name in SETTINGS}
+    for path in sorted(folder.glob("*.mcap")):
+        with open(path, "rb") as f:
+            for _schema, _channel, msg in make_reader(f).iter_messages(topics=["/gimbal/cycle"]):
+                row = json.loads(msg.data)
+                win = where.get(int(row["cycle"]))
+                if win is not None and row["lateness_us"] is not None:
+                    win["logged"] += 1
+                    pooled[win["name"]].append(float(row["lateness_us"]))
+    return pooled
 
 
 def transport_floor(cycles: int, priority: int) -> dict[str, Any]:
@@ -310,14 +436,8 @@ def main(plan: dict[str, Any]) -> dict[str, Any]:
                                            ).as_dict()
         out["transport"] = transport_floor(int(plan["main_s"] * 1000), int(plan["priority"]))
         prio = int(plan["priority"])
-        out["main"] = service_run(tmp, plan["main_s"], True, "main", prio)
-        out["pairs"] = []
-        out["floods"] = []
-        for i in range(plan["pairs"]):
-            out["pairs"].append([service_run(tmp, plan["pair_s"], False, f"quiet{i}", prio),
-                                 service_run(tmp, plan["pair_s"], True, f"loaded{i}", prio)])
-            out["floods"].append(service_run(tmp, plan["pair_s"], False, f"flood{i}", prio,
-                                             flood=True))
+        out["main"] = service_run(tmp, plan["main_s"], "main", prio)
+        out["windows"] = windows_run(tmp, int(plan["rounds"]), float(plan["window_s"]), prio)
         out["lockstep"] = lockstep(tmp, plan["scenario"])
     return out
 

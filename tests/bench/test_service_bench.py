@@ -10,12 +10,13 @@ Budgets (issue [R]), the figures from the service's own ``status`` (docs/design.
   cyclictest counts a late wake-up once) <= cyclictest's wake-ups later than 500 us (printed
   beside: the transport's own floor, udp_floor.py); compute per cycle (TPDOs in -> RPDOs out)
   median <= 150 us; SIGTERM -> exit 0 in 2 s;
-- a goal every 100 ms and state at 50 Hz move lateness p99 by <= 10 % against a quiet run:
-  quiet and loaded runs interleaved and repeated (fresh processes each), median of the loaded
-  p99s <= 1.1 x median of the quiet p99s + 1 us (the histograms' resolution: the spinning clock
-  keeps p99 at a few us, where 10 % is below one bin);
+- a goal every 100 ms and state at 50 Hz move lateness p99 by <= 10 % against quiet: in one
+  service run (rt_service.py, 3.), quiet, loaded and flooded windows rotated over ``ROUNDS``
+  rounds, every cycle's lateness from the service's log, pooled per setting: loaded p99 <=
+  1.1 x quiet p99 + 1 us (the histograms' resolution: the spinning clock keeps p99 at a few
+  us when the host is calm, where 10 % is below one bin);
 - a flood of 10,000 goal puts/s (tests/reliability/flood.py, its own process; issue [D]) moves
-  lateness p99 by <= 20 % against the same quiet runs (+ 1 us), one flooded run per pair;
+  lateness p99 by <= 20 % against quiet, the same windows: flooded p99 <= 1.2 x quiet + 1 us;
 - every run holds or moves the gimbal to its end (no quick stop) and takes >= 90 % of the goals;
 - ``sim --bus external`` in lockstep against a ``drive-emulator --scenario`` process: >= 3 x
   real time.
@@ -29,7 +30,7 @@ The session (rt_service.py) runs once per module; each budget is its own test.
 from __future__ import annotations
 
 import json
-import statistics
+import math
 import subprocess
 import sys
 import tomllib
@@ -44,8 +45,8 @@ from rt import ensure_cyclictest, in_netns
 ROOT = Path(__file__).resolve().parents[2]
 SESSION = Path(__file__).resolve().with_name("rt_service.py")
 MAIN_S = 60.0
-PAIR_S = 15.0
-PAIRS = 2
+WINDOW_S = 5.0
+ROUNDS = 6
 SCENARIO = "scenarios/table-4-2.toml"
 
 
@@ -58,13 +59,13 @@ def _priority() -> int:
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     ensure_cyclictest()
-    plan = {"main_s": MAIN_S, "pair_s": PAIR_S, "pairs": PAIRS, "priority": _priority(),
+    plan = {"main_s": MAIN_S, "window_s": WINDOW_S, "rounds": ROUNDS, "priority": _priority(),
             "scenario": SCENARIO}
     path = tmp_path_factory.mktemp("service-bench") / "plan.json"
     path.write_text(json.dumps(plan))
     r = subprocess.run(in_netns([sys.executable, str(SESSION), str(path)]), cwd=ROOT,
                        capture_output=True, text=True,
-                       timeout=360 + 2 * MAIN_S + 3 * PAIRS * PAIR_S + 10 * (1 + 3 * PAIRS))
+                       timeout=360 + 4 * MAIN_S + 3 * ROUNDS * (WINDOW_S + 2))
     lines = r.stdout.strip().splitlines()
     if r.returncode != 0 or not lines:
         pytest.fail(f"service bench session failed (exit {r.returncode}): "
@@ -88,6 +89,28 @@ def _timing(run: dict[str, Any]) -> dict[str, Any]:
     return t
 
 
+def p99_us(values: list[float]) -> float:
+    """The 99th percentile as the service's status gives it (gimbal_rt.cycle.clock): the upper
+    edge of the 1 us bin holding the ceil(0.99 n)-th smallest value. Computed here, from the
+    values, not by the code under test."""
+    a = sorted(values)
+    return float(math.floor(a[math.ceil(0.99 * len(a)) - 1]) + 1)
+
+
+def _windows(res: dict[str, Any]) -> dict[str, Any]:
+    """The windows run, if it worked to its end (else the test fails, saying why)."""
+    w: dict[str, Any] = res["windows"]
+    if "error" in w:
+        pytest.fail(f"windows run: {w['error']}")
+    _timing(w)
+    for name, values in w["lateness_us"].items():
+        cycles = sum(x["k1"] - x["k0"] for x in w["windows"] if x["name"] == name)
+        if len(values) < 0.99 * cycles:  # the figure must be of (nearly) every cycle
+            pytest.fail(f"windows run: the log holds {len(values)} of the {cycles} {name} "
+                        "cycles")
+    return w
+
+
 def _print(res: dict[str, Any]) -> None:
     c = res["cyclictest"]
     print(f"\n{'':<14}{'cycles':>8}{'p50 us':>9}{'p99 us':>9}{'max us':>10}{'misses':>8}")
@@ -100,8 +123,7 @@ def _print(res: dict[str, Any]) -> None:
         print(f"{'udp floor':<14}{f['cycles']:>8}{f['p50_us']:>9.0f}{f['p99_us']:>9.0f}"
               f"{f['max_us']:>10.0f}{f['slow']:>8}   (round trip ping -> 3 frames, python-can "
               f"only; misses: > {f['slow_us']} us, {f['lost']} lost)")
-    runs = [res["main"]] + [r for pair in res["pairs"] for r in pair] + res.get("floods", [])
-    for run in runs:
+    for run in (res["main"], res["windows"]):
         if "error" in run:
             print(f"{run['tag']:<14}error: {run['error']}")
             continue
@@ -110,18 +132,31 @@ def _print(res: dict[str, Any]) -> None:
               f"{t['lateness_p99_us']:>9.0f}{t['lateness_max_us']:>10.0f}{t['misses']:>8}"
               f"   compute p50 {t['compute_p50_us']:.0f} p99 {t['compute_p99_us']:.0f} us, "
               f"bus wait p50 {t.get('bus_wait_p50_us') or 0:.0f} p99 "
-              f"{t.get('bus_wait_p99_us') or 0:.0f} us, "
-              f"process CPU {run['cpu_per_cycle_us']:.0f} us/cycle"
+              f"{t.get('bus_wait_p99_us') or 0:.0f} us"
+              + (f", process CPU {run['cpu_per_cycle_us']:.0f} us/cycle"
+                 if "cpu_per_cycle_us" in run else "")
               + (f", state {run['state_hz']:.1f} Hz, goals {run['goals_accepted']}/"
-                 f"{run['goals_sent']} accepted" if run["loaded"] else ""))
+                 f"{run['goals_sent']} accepted" if run.get("state_hz") else ""))
+    w = res["windows"]
+    if "error" not in w:
+        for name, values in w["lateness_us"].items():
+            per = []
+            for x in w["windows"]:
+                if x["name"] == name:
+                    per.append(f"{x['k1'] - x['k0']}/{x['logged']}")
+            late = 100 * sum(1 for v in values if v > 10.0) / max(1, len(values))
+            print(f"  windows {name:<7} {len(values):>6} cycles logged, lateness p99 "
+                  f"{p99_us(values) if values else float('nan'):.0f} us, max "
+                  f"{max(values, default=float('nan')):.0f} us, {late:.2f} % later than 10 us "
+                  f"(cycles/logged per window: {' '.join(per)})")
+        print(f"  flood: {w.get('flood')}")
     print(f"lockstep: {res['lockstep']}")
 
 
 def test_bench_service_runs_without_a_stop(session: dict[str, Any]) -> None:
     """The figures below are a working loop's only if the service held or moved the gimbal the
     whole run (a quick stop leaves a loop with nothing to compute) and took the goals."""
-    runs = ([session["main"]] + [r for pair in session["pairs"] for r in pair]
-            + session.get("floods", []))
+    runs = [session["main"], session["windows"]]
     bad = []
     for run in runs:
         if "error" in run:
@@ -131,9 +166,11 @@ def test_bench_service_runs_without_a_stop(session: dict[str, Any]) -> None:
         if st.get("state") not in ("holding", "moving") or st.get("faults"):
             bad.append(f"{run['tag']}: state {st.get('state')}, faults {st.get('faults')}, "
                        f"drives {st.get('drive_states')}")
-        elif run["loaded"] and run["goals_accepted"] < 0.9 * run["goals_sent"]:
+        elif run["goals_accepted"] < 0.9 * run["goals_sent"]:
             bad.append(f"{run['tag']}: {run['goals_accepted']} of {run['goals_sent']} goals "
                        "accepted")
+        elif run["exit_code"] != 0:
+            bad.append(f"{run['tag']}: exit {run['exit_code']} after SIGTERM")
     print(f"\nBENCH service_runs_without_a_stop: {len(runs) - len(bad)} of {len(runs)} runs "
           "(budget all)")
     assert not bad, "; ".join(bad)
@@ -175,24 +212,25 @@ def test_bench_service_exits_on_sigterm(session: dict[str, Any]) -> None:
 
 
 def test_bench_service_load_moves_lateness_little(session: dict[str, Any]) -> None:
-    quiet = [_timing(q)["lateness_p99_us"] for q, _ in session["pairs"]]
-    loaded = [_timing(ld)["lateness_p99_us"] for _, ld in session["pairs"]]
-    for _, ld in session["pairs"]:  # the load was there: state at its rate
-        assert ld["state_hz"] >= 45.0, f"{ld['tag']}: state at {ld['state_hz']:.1f} Hz"
-    q, ld = statistics.median(quiet), statistics.median(loaded)
+    w = _windows(session)
+    assert w["state_hz"] >= 45.0, f"state at {w['state_hz']:.1f} Hz in the loaded windows"
+    q, ld = p99_us(w["lateness_us"]["quiet"]), p99_us(w["lateness_us"]["loaded"])
     check("service_lateness_loaded_vs_quiet", "p99", ld, 1.1 * q + 1.0,
-          note=f"1.1 x quiet p99 {q:.0f} us + 1 us; quiet {quiet}, loaded {loaded}")
+          note=f"1.1 x quiet p99 {q:.0f} us + 1 us; {ROUNDS} windows of {WINDOW_S:g} s each, "
+               "pooled, one run")
 
 
 def test_bench_service_goal_flood_moves_lateness_little(session: dict[str, Any]) -> None:
     """Issue [D]: a flood of 10,000 goal puts/s (its own process) moves lateness p99 by
-    <= 20 % against the quiet runs of the same session (+ 1 us, the histograms' resolution)."""
-    quiet = [_timing(q)["lateness_p99_us"] for q, _ in session["pairs"]]
-    flooded = [_timing(f)["lateness_p99_us"] for f in session["floods"]]
-    q, fl = statistics.median(quiet), statistics.median(flooded)
+    <= 20 % against quiet (+ 1 us, the histograms' resolution): the windows of one run."""
+    w = _windows(session)
+    flood = w.get("flood") or []
+    rate = json.loads(flood[-1]).get("rate", 0) if flood else 0
+    assert rate >= 9000, f"the flood ran at {rate}/s, not 10,000/s: {flood}"
+    q, fl = p99_us(w["lateness_us"]["quiet"]), p99_us(w["lateness_us"]["flood"])
     check("service_lateness_flood_vs_quiet", "p99", fl, 1.2 * q + 1.0,
-          note=f"1.2 x quiet p99 {q:.0f} us + 1 us; quiet {quiet}, flooded {flooded}; "
-               f"flood: {[f.get('flood') for f in session['floods']]}")
+          note=f"1.2 x quiet p99 {q:.0f} us + 1 us; {ROUNDS} windows of {WINDOW_S:g} s each, "
+               f"pooled, one run; flood {rate}/s")
 
 
 def test_bench_sim_external_lockstep(session: dict[str, Any]) -> None:
