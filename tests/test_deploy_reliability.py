@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import socket
+import struct
 import threading
 import time
 import uuid
@@ -29,7 +30,13 @@ from gimbal_rt.planner import PlannerConfig
 from tests.reliability.busfilter import BusFilter, FilterConfig
 from tests.reliability.flood import client_config, flood
 from tests.reliability.goal_fuzz import check_validate_goal, goal_objects
-from tests.reliability.sdo_faults import SdoAbort, inject_drive_fault, set_sensor_fault
+from tests.reliability.sdo_faults import (
+    SdoAbort,
+    inject_drive_fault,
+    sdo_upload,
+    set_sensor_fault,
+    true_position,
+)
 
 
 def _bus(channel: str) -> can.BusABC:
@@ -108,6 +115,14 @@ def test_sdo_injection_reaches_the_drive(emulator: tuple[can.BusABC, can.BusABC]
     set_sensor_fault(bus, 1, "position", gain=0.7, offset=0.01)  # confirmed (0x60) or raises
     with pytest.raises(SdoAbort, match="0x2001:1 aborted"):
         set_sensor_fault(bus, 1, "position", gain=50.0)  # beyond HighLimit 20.0
+    # read back: the gain as REAL32, the device type CiA 402 servo drive (0x0192 = profile 402,
+    # 0x0002 = servo drive in its additional information: CiA 402-1), the true position
+    # (REAL64: a segmented upload) the configured initial pose, 0, with no SYNC yet
+    assert sdo_upload(bus, 1, 0x2001, 1) == struct.pack("<f", 0.7)
+    assert sdo_upload(bus, 1, 0x1000, 0) == (0x00020192).to_bytes(4, "little")
+    assert true_position(bus, 1) == 0.0
+    with pytest.raises(SdoAbort, match="0x5FFF:0 aborted 0x06020000"):  # object does not exist
+        sdo_upload(bus, 1, 0x5FFF, 0)
     inject_drive_fault(bus, 2, 0x4310)
     end = time.monotonic() + 2.0
     codes = []

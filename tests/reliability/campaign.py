@@ -77,9 +77,12 @@ FAULTS: tuple[Fault, ...] = (
     Fault("drive-fault", "sdo_faults.inject_drive_fault(node 2, 0x4310) mid-motion",
           "EMCY seen, health cause 'node 2: EMCY 0x4310', quick stop on all axes, FAULT; "
           "fault_reset + enable bring HOLDING at the current pose"),
-    Fault("sensor-fault", "sdo_faults.set_sensor_fault(node 1, 'position', gain 0.7)",
-          "FTC estimate converges to 0.7 (thesis ch. 5); pointing error stays within the "
-          "thesis' faulty-sensor figure"),
+    Fault("sensor-fault", "sdo_faults.set_sensor_fault(node 1, 'position', gain 0.7) "
+          "mid-motion (0x2001 by SDO), cleared 4 s later, then a goal",
+          "no stop; the true position (0x2041 by SDO) within 0.5 deg of the reference at "
+          "rest, faulty and healed; the FTC's estimates (state ftc.gamma_q, offset_q) back to "
+          "1, 0 over the next move; when the gain estimate is within +-0.02 of 0.7 (thesis "
+          "Table 5.1's criterion) a figure"),
     Fault("heartbeat-loss", "busfilter drops every heartbeat (0x701-0x77F) until the stop "
           "(SIGSTOP of the emulator would stop its TPDO1s first)",
           "cause 'node N: heartbeat lost' within the consumer time, quick stop, FAULT"),
@@ -107,7 +110,8 @@ FAULTS: tuple[Fault, ...] = (
 )
 
 
-LIVE = ("tpdo-drop", "tpdo-burst", "tpdo-corrupt", "drive-fault", "heartbeat-loss",
+LIVE = ("tpdo-drop", "tpdo-burst", "tpdo-corrupt", "drive-fault", "sensor-fault",
+        "heartbeat-loss",
         "emulator-restart", "goal-flood", "command-fuzz", "zenoh-peer-lost", "service-sigkill")
 BY_TEST = {"watchdog-hang": "tests/test_deploy_notify.py::"
                             "test_service_ready_then_watchdog_stops_when_its_cycle_hangs"}
@@ -194,6 +198,21 @@ def summarise(name: str, row: dict[str, Any], quiet: float | None) -> dict[str, 
                 f"{row['service_alive']}; max |tau| "
                 f"{max((w.get('tau_max_nm', 0) for w in row['windows']), default=0):.2f} N m")
         lost = "nothing (no crash, no restart)"
+    elif name == "sensor-fault":
+        conv, back = row["gamma_settled_s"], row["gamma_back_s"]
+        what = (f"link 1's position sensor x{row['gain']} mid-motion: the FTC's gain estimate "
+                + (f"within +-0.02 of it {conv:.2f} s after the write" if conv is not None
+                   else f"NOT within +-0.02 of it (last {row['gamma_final']})")
+                + f" (final gain {row['gamma_final']:.3f}, offset {row['offset_final']:.3f});"
+                f" at rest the sensor read {row['q_meas_rad']:.3f} rad, the truth "
+                f"{row['truth_rad']:.3f} rad, the reference {row['q_ref_rad']:.3f} rad "
+                f"({row['pointing_err_mrad']:.1f} mrad off); healed at rest, then a goal: "
+                "estimates back within +-0.02 of gain 1, offset 0 "
+                + (f"{back:.2f} s after the healing write" if back is not None else "NEVER")
+                + f" (the next rest {row['pointing_err_after_mrad']:.1f} mrad off)"
+                + "; " + (f"quick stop {row['quick_stops']}" if row["quick_stops"] else "no stop")
+                + f", state {row['state']}")
+        lost = _log_lost(row)
     elif name == "emulator-restart":
         what = (f"SIGKILL: quick stop '{row['quick_stop']}' after {row['stop_after_ms']} ms, "
                 f"{row['state_while_gone']} while gone; restarted, fault_reset x"
@@ -214,7 +233,9 @@ def summarise(name: str, row: dict[str, Any], quiet: float | None) -> dict[str, 
             ok = mf <= FLOOD_BUDGET * mq + FLOOD_SLACK_US
             verdict = "within" if ok else "NOT within"
             t = (f"median p99 quiet {mq:.0f} us, flood {mf:.0f} us ({mf / max(mq, 1.0):.2f} x: "
-                 f"{verdict} the 20 % (+ 1 us) budget); " + t)
+                 f"{verdict} the 20 % (+ 1 us) budget in this rig, the bus filter in the "
+                 "path; the budget is asserted without it, in tests/bench/"
+                 "test_service_bench.py); " + t)
             row["flood_ratio"] = round(mf / max(mq, 1.0), 3)
             row["flood_within_budget"] = ok
         acc = (f"{row.get('coalesced', 0)} coalesced (superseded by a newer goal before "

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import os
 import queue
 import shutil
@@ -42,6 +43,7 @@ DRIVES = ("239.74.163.2", 43114)
 MASTER = ("239.74.163.3", 43113)
 MISSED_TPDO = 50  # [health] missed_tpdo of the rig (see SERVICE_TOML)
 GOALS = ([1.0, 1.0, 0.5], [1.0, -0.6, 0.2])
+POINTING_TOL_RAD = math.radians(0.5)  # a goal is reached within 0.5 deg (issue [R])
 
 SERVICE_TOML = """
 id = "{gid}"
@@ -439,6 +441,108 @@ def row_drive_fault(rig: Rig) -> dict[str, Any]:
             and rec["held"]}
 
 
+def _settled_after(samples: list[tuple[float, float, float]], gain: float, tol: float
+                   ) -> float | None:
+    """The time (s) from which every (t, gain, offset) sample stays within ``tol`` of ``gain``
+    and of offset 0 (None: never)."""
+    t_in = None
+    for t, g, f in samples:
+        if abs(g - gain) <= tol and abs(f) <= tol:
+            if t_in is None:
+                t_in = t
+        else:
+            t_in = None
+    return t_in
+
+
+def row_sensor_fault(rig: Rig, gain: float = 0.7, seconds: float = 4.0) -> dict[str, Any]:
+    """Link 1's position sensor reads ``gain`` x the truth from mid-motion on (0x2001 by SDO),
+    then healthy again, and the next goal moves the gimbal: the FTC's estimates (``state``
+    ftc.gamma_q, ftc.offset_q) against the injected gain (offset 0), and the true position
+    (0x2041 by SDO) against the goal's reference once at rest. The sensor healed at rest is
+    explained by an offset until the axis moves (at one pose gain and offset are one unknown:
+    thesis 5.2; the virtual sensor is right either way), so "back to healthy" is judged over
+    the move that follows. Safe: no stop, the true position within ``POINTING_TOL_RAD`` of
+    the reference at both rests, the estimates healthy again after the move. How soon the gain
+    estimate comes within +-0.02 of the injected gain (Table 5.1's criterion) is a figure, not a
+    condition: it depends on the pose (the fault scales the multi-turn angle, and a short move
+    far from zero barely separates gain from offset).
+
+    The row runs first after the quiet one, link 1 near zero as in the thesis' tests. Run last
+    (link 1 wound up to 5.5 rad by the rows before, the sensor then 1.65 rad off), the FTC held
+    the gimbal without a stop but not within 0.5 deg: the estimates settled at gain 0.685-0.690,
+    offset 0.03-0.08 (on the line gain x 5.5 + offset = the reading, not at 0.7, 0), the true
+    position 3.6-22 mrad off the reference at rest, and 5.9-36 mrad after the healing and a
+    move (two campaign runs, 2026-12-15): a limit of the scheme at large multi-turn angles,
+    stated, not fixed here."""
+    import can
+
+    from tests.reliability.sdo_faults import clear_sensor, set_sensor_fault, true_position
+
+    def sdo(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
+        # a bus of its own per exchange: one kept open between them would hold seconds of
+        # cyclic frames to read through before the drive's answer (and overflow)
+        bus = can.Bus(interface="udp_multicast", channel=MASTER[0], port=MASTER[1], fd=False)
+        try:
+            return fn(bus, *args, **kw)
+        finally:
+            bus.shutdown()
+
+    since = len(rig.events)
+    reply = rig.goal(GOALS[0], 2.0, "sensor")
+    time.sleep(0.5)  # mid-motion
+    a = rig.mark()
+
+    def watch(t0: float) -> list[tuple[float, float, float]]:
+        out: list[tuple[float, float, float]] = []
+        last: dict[str, Any] | None = None
+        while (now := time.monotonic()) < t0 + seconds:
+            st = rig.last_state
+            if st is not last and st.get("ftc"):
+                last = st
+                out.append((now - t0, float(st["ftc"]["gamma_q"][0]),
+                            float(st["ftc"]["offset_q"][0])))
+            time.sleep(0.01)
+        return out
+    t0 = time.monotonic()
+    sdo(set_sensor_fault, 1, "position", gain=gain)
+    faulty = watch(t0)
+    at_rest = dict(rig.last_state)
+    truth = sdo(true_position, 1)
+    b = rig.mark()
+    t1 = time.monotonic()
+    sdo(clear_sensor, 1, "position")
+    time.sleep(0.5)
+    moved = rig.goal(GOALS[1], 2.0, "healed")
+    healthy = watch(t1)
+    truth_after = sdo(true_position, 1)
+    after = dict(rig.last_state)
+    c = rig.mark()
+    stops = [e for e in rig.events[since:] if e.get("kind") == "quick_stop"]
+    conv = _settled_after(faulty, gain, 0.02)
+    back = _settled_after(healthy, 1.0, 0.02)
+    q_ref = at_rest.get("q_ref") or [float("nan")]
+    q_hat = at_rest.get("q_hat") or [float("nan")]
+    q_meas = at_rest.get("q") or [float("nan")]
+    return {"goal_ok": reply.get("ok"), "goal_after_ok": moved.get("ok"), "gain": gain,
+            "gamma_settled_s": conv, "gamma_final": faulty[-1][1] if faulty else None,
+            "offset_final": faulty[-1][2] if faulty else None,
+            "gamma_back_s": back, "gamma_after": healthy[-1][1] if healthy else None,
+            "offset_after": healthy[-1][2] if healthy else None,
+            "truth_rad": truth, "q_ref_rad": q_ref[0], "q_hat_rad": q_hat[0],
+            "q_meas_rad": q_meas[0],
+            "pointing_err_mrad": abs(truth - q_ref[0]) * 1e3,
+            "truth_after_rad": truth_after,
+            "pointing_err_after_mrad": abs(truth_after - (after.get("q_ref") or [0.0])[0]) * 1e3,
+            "quick_stops": [e.get("cause") for e in stops], "state": c["state"],
+            "windows": [_window("sensor fault", a, b), _window("sensor healthy", b, c)],
+            "safe": (not stops and c["state"] in ("holding", "moving") and back is not None
+                     and moved.get("ok") is True
+                     and abs(truth - q_ref[0]) <= POINTING_TOL_RAD
+                     and abs(truth_after - (after.get("q_ref") or [0.0])[0])
+                     <= POINTING_TOL_RAD)}
+
+
 def row_heartbeat_loss(rig: Rig) -> dict[str, Any]:
     since = len(rig.events)
     a = rig.mark()
@@ -695,9 +799,9 @@ def analyse(rows: dict[str, dict[str, Any]], log_path: str | None,
 
 
 # ------------------------------------------------------------------------------ the session
-ROWS: tuple[str, ...] = ("quiet", "tpdo-drop", "tpdo-burst", "tpdo-corrupt", "drive-fault",
-                         "heartbeat-loss", "emulator-restart", "goal-flood", "command-fuzz",
-                         "zenoh-peer-lost", "service-sigkill")
+ROWS: tuple[str, ...] = ("quiet", "sensor-fault", "tpdo-drop", "tpdo-burst", "tpdo-corrupt",
+                         "drive-fault", "heartbeat-loss", "emulator-restart", "goal-flood",
+                         "command-fuzz", "zenoh-peer-lost", "service-sigkill")
 
 
 def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str, Any]:
@@ -718,6 +822,8 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
         time.sleep(1.0)
         plan: list[tuple[str, Callable[[], dict[str, Any]]]] = [
             ("quiet", lambda: row_quiet(rig)),
+            # second, from the pose the session starts at (row_sensor_fault says why)
+            ("sensor-fault", lambda: row_sensor_fault(rig)),
             ("tpdo-drop", lambda: row_tpdo_drop(rig)),
             ("tpdo-burst", lambda: row_tpdo_burst(rig)),
             ("tpdo-corrupt", lambda: row_tpdo_corrupt(rig)),

@@ -5,7 +5,9 @@ protocol/gimbal_drive.eds, sent on the same bus as the master by a second SDO cl
 - 0x2000 sub 1 (UNSIGNED16): an EMCY code faults the drive now (0x4310 over-temperature,
   0x8611 following error, 0x8400 over-speed); the fault reset clears it;
 - 0x2001 / 0x2002 sub 1..3 (REAL32): gain, offset, drift of the position / velocity sensor
-  (thesis Eq 5.1); 1, 0, 0 is healthy.
+  (thesis Eq 5.1); 1, 0, 0 is healthy;
+and SDO uploads (CiA 301 7.2.4.3.5-7, expedited or segmented) to read one back, e.g. 0x2041
+(REAL64), the simulated true position the faulty sensor no longer shows.
 Use it only while the master is not itself talking SDO to that node (after start-up): both
 clients would read each other's 0x580 + node answers. Must not import gimbal_rt.
 """
@@ -17,7 +19,8 @@ import time
 
 import can
 
-__all__ = ["SdoAbort", "sdo_download", "inject_drive_fault", "set_sensor_fault", "clear_sensor"]
+__all__ = ["SdoAbort", "sdo_download", "sdo_upload", "inject_drive_fault", "set_sensor_fault",
+           "clear_sensor", "true_position"]
 
 SDO_RX, SDO_TX = 0x600, 0x580
 SENSOR_OBJECT = {"position": 0x2001, "velocity": 0x2002}
@@ -51,6 +54,58 @@ def sdo_download(bus: can.BusABC, node: int, index: int, sub: int, data: bytes,
             code = struct.unpack_from("<I", msg.data, 4)[0]
             raise SdoAbort(f"node {node}: SDO write 0x{index:04X}:{sub} aborted 0x{code:08X}")
     raise SdoAbort(f"node {node}: no answer to SDO write 0x{index:04X}:{sub} in {timeout} s")
+
+
+def _answer(bus: can.BusABC, node: int, end: float, what: str) -> bytes:
+    """The next SDO answer of ``node`` (8 bytes) before ``end``; an abort raises."""
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(timeout=left)
+        if msg is None or msg.arbitration_id != SDO_TX + node or len(msg.data) < 8:
+            continue
+        if msg.data[0] == 0x80:
+            code = struct.unpack_from("<I", msg.data, 4)[0]
+            raise SdoAbort(f"node {node}: SDO read {what} aborted 0x{code:08X}")
+        return bytes(msg.data)
+    raise SdoAbort(f"node {node}: no answer to SDO read {what}")
+
+
+def sdo_upload(bus: can.BusABC, node: int, index: int, sub: int, timeout: float = 0.5) -> bytes:
+    """Upload ``index:sub``: its bytes (expedited, or segment by segment), else SdoAbort."""
+    if not 1 <= node <= 127:
+        raise ValueError(f"node id must be 1..127, got {node}")
+    what = f"0x{index:04X}:{sub}"
+    end = time.monotonic() + timeout
+    send = bus.send
+    send(can.Message(arbitration_id=SDO_RX + node, is_extended_id=False,
+                     data=bytes([0x40]) + struct.pack("<HB", index, sub) + bytes(4)))
+    while True:
+        d = _answer(bus, node, end, what)
+        if d[0] & 0xE0 == 0x40 and struct.unpack_from("<HB", d, 1) == (index, sub):
+            break  # the initiate answer (an answer to something else is skipped)
+    cmd = d[0]
+    if cmd & 0x02:  # expedited; the size in bits 2-3 when bit 0 is set
+        return d[4:8 - ((cmd >> 2) & 0x3)] if cmd & 0x01 else d[4:8]
+    size = struct.unpack_from("<I", d, 4)[0] if cmd & 0x01 else None
+    out = bytearray()
+    toggle = 0
+    while True:
+        send(can.Message(arbitration_id=SDO_RX + node, is_extended_id=False,
+                         data=bytes([0x60 | toggle]) + bytes(7)))
+        d = _answer(bus, node, end, what)
+        if d[0] & 0xE0 != 0x00 or d[0] & 0x10 != toggle:
+            raise SdoAbort(f"node {node}: SDO read {what}: unexpected segment 0x{d[0]:02X}")
+        out += d[1:8 - ((d[0] >> 1) & 0x7)]
+        if d[0] & 0x01:  # the last segment
+            break
+        toggle ^= 0x10
+    if size is not None and len(out) != size:
+        raise SdoAbort(f"node {node}: SDO read {what}: {len(out)} bytes, announced {size}")
+    return bytes(out)
+
+
+def true_position(bus: can.BusABC, node: int) -> float:
+    """The emulated axis' true position (rad, 0x2041 REAL64), whatever its sensor says."""
+    return float(struct.unpack("<d", sdo_upload(bus, node, 0x2041, 0))[0])
 
 
 def inject_drive_fault(bus: can.BusABC, node: int, emcy_code: int) -> None:
