@@ -20,6 +20,7 @@ emulator library itself never imports gimbal_rt.sim.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -132,6 +133,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             timer = threading.Timer(args.duration, stop.set)
             timer.daemon = True
             timer.start()
+        # What exists now (the imports, the model, the dictionaries: ~55,000 objects) is never
+        # scanned again, as the service's clock does for its own: a full collection of it took
+        # 15-57 ms (measured), SYNCs unanswered meanwhile (the likely cause of a rare "node N:
+        # 50 TPDO1 missing in a row" in the benchmarks); after the freeze one takes
+        # microseconds. Hardware drives do not pause; neither should their stand-in.
+        gc.collect()
+        gc.freeze()
         t0 = time.monotonic()
         emu.serve(stop)
         print(f"drive-emulator: stopped after {time.monotonic() - t0:.1f} s, {emu.k} SYNCs, "

@@ -31,6 +31,19 @@ def test_runs_and_prints_the_bus_load() -> None:
     assert "0 internal errors" in r.stdout
 
 
+def test_serves_with_its_start_up_objects_out_of_the_collectors_reach() -> None:
+    """The objects of the start-up are frozen before the drives serve (a full collection of
+    them took 15-57 ms, SYNCs unanswered meanwhile); what is frozen is CPython's own count."""
+    code = ("import gc, sys\nfrom drive_emulator.cli import main\n"
+            "rc = main(['-i', 'virtual', '-c', 'gc-test', '--duration', '0.2'])\n"
+            "print('frozen', gc.get_freeze_count())\nsys.exit(rc)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    frozen = int(r.stdout.strip().splitlines()[-1].split()[1])
+    assert frozen > 10_000  # the imports alone hold tens of thousands of objects
+
+
 @pytest.mark.parametrize("args, words", [
     (["--nodes", "4"], "nodes must be distinct axis numbers"),
     (["--period", "0.5"], "period must be in"),
