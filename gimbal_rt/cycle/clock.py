@@ -265,7 +265,7 @@ class RealtimeClock:
             sys.setswitchinterval(self.switch_interval)
             self._restore.append(lambda: sys.setswitchinterval(old_si))
         self.phase_ns = quiet_phase(spin_gaps(ALIGN_S), self.period_ns) if self.align else None
-        self.t0_ns = self._aligned(time.monotonic_ns() + self.period_ns) - self.period_ns
+        self.reanchor(0)
         self.started = True
 
     def _aligned(self, due_ns: int) -> int:
@@ -427,7 +427,7 @@ class HelperGate:
         c = self._clock
         if not c.started:
             return
-        room = (c.t0_ns + (self._next() + 1) * c.period_ns - c.spin_ns) - time.monotonic_ns()
+        room = c.deadline_ns(self._next()) - c.spin_ns - time.monotonic_ns()
         if room >= self.need_ns * min(max(units, 1), self.max_units):
             return
         pause = room + self.work_ns

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import math
 import os
@@ -28,7 +29,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -401,24 +402,33 @@ def row_tpdo_corrupt(rig: Rig, seconds: float = 4.0) -> dict[str, Any]:
             "safe": alive and (rec is None or rec["held"])}
 
 
-def row_drive_fault(rig: Rig) -> dict[str, Any]:
+@contextlib.contextmanager
+def _sdo_bus() -> Iterator[Any]:
+    """A second SDO client's bus on the master's side, for one exchange: one kept open between
+    exchanges would hold seconds of cyclic frames to read through before a drive's answer."""
     import can
 
+    bus = can.Bus(interface="udp_multicast", channel=MASTER[0], port=MASTER[1], fd=False)
+    try:
+        yield bus
+    finally:
+        bus.shutdown()
+
+
+def row_drive_fault(rig: Rig) -> dict[str, Any]:
     from tests.reliability.sdo_faults import inject_drive_fault
 
     since = len(rig.events)
     reply = rig.goal(GOALS[1], 2.0, "fault")
     time.sleep(0.7)  # mid-motion
     a = rig.mark()
-    bus = can.Bus(interface="udp_multicast", channel=MASTER[0], port=MASTER[1], fd=False)
-    try:
-        t0 = time.monotonic()
-        inject_drive_fault(bus, 2, 0x4310)
-        sdo = "confirmed"
-    except Exception as exc:  # the figure is what happened, whatever it was
-        sdo = f"{type(exc).__name__}: {exc}"
-    finally:
-        bus.shutdown()
+    with _sdo_bus() as bus:
+        try:
+            t0 = time.monotonic()
+            inject_drive_fault(bus, 2, 0x4310)
+            sdo = "confirmed"
+        except Exception as exc:  # the figure is what happened, whatever it was
+            sdo = f"{type(exc).__name__}: {exc}"
     stop = _stop_event(rig, since, 3.0)
     time.sleep(0.3)
     b = rig.mark()
@@ -475,18 +485,11 @@ def row_sensor_fault(rig: Rig, gain: float = 0.7, seconds: float = 4.0) -> dict[
     position 3.6-22 mrad off the reference at rest, and 5.9-36 mrad after the healing and a
     move (two campaign runs, 2026-12-15): a limit of the scheme at large multi-turn angles,
     stated, not fixed here."""
-    import can
-
     from tests.reliability.sdo_faults import clear_sensor, set_sensor_fault, true_position
 
     def sdo(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
-        # a bus of its own per exchange: one kept open between them would hold seconds of
-        # cyclic frames to read through before the drive's answer (and overflow)
-        bus = can.Bus(interface="udp_multicast", channel=MASTER[0], port=MASTER[1], fd=False)
-        try:
+        with _sdo_bus() as bus:
             return fn(bus, *args, **kw)
-        finally:
-            bus.shutdown()
 
     since = len(rig.events)
     reply = rig.goal(GOALS[0], 2.0, "sensor")

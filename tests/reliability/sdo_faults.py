@@ -30,6 +30,28 @@ class SdoAbort(RuntimeError):
     """The drive refused the write (abort code in the message), or did not answer."""
 
 
+def _answer(bus: can.BusABC, node: int, end: float, what: str, timeout: float,
+            match: tuple[int, int] | None = None) -> bytes:
+    """The next SDO answer of ``node`` (8 bytes) before ``end``: one about object ``match``
+    (index, sub) when given (segments name none); an abort raises SdoAbort naming ``what``."""
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(timeout=left)
+        if msg is None or msg.arbitration_id != SDO_TX + node or len(msg.data) < 8:
+            continue
+        d = bytes(msg.data)
+        if match is not None and struct.unpack_from("<HB", d, 1) != match:
+            continue
+        if d[0] == 0x80:
+            code = struct.unpack_from("<I", d, 4)[0]
+            raise SdoAbort(f"node {node}: SDO {what} aborted 0x{code:08X}")
+        return d
+    raise SdoAbort(f"node {node}: no answer to SDO {what} in {timeout} s")
+
+
+def _request(bus: can.BusABC, node: int, data: bytes) -> None:
+    bus.send(can.Message(arbitration_id=SDO_RX + node, data=data, is_extended_id=False))
+
+
 def sdo_download(bus: can.BusABC, node: int, index: int, sub: int, data: bytes,
                  timeout: float = 0.5) -> None:
     """Expedited download of 1..4 bytes; returns once the drive confirmed, else SdoAbort."""
@@ -39,49 +61,22 @@ def sdo_download(bus: can.BusABC, node: int, index: int, sub: int, data: bytes,
         raise ValueError(f"node id must be 1..127, got {node}")
     n = 4 - len(data)
     cmd = (1 << 5) | (n << 2) | 0x02 | 0x01  # initiate download, expedited, size indicated
-    frame = bytes([cmd]) + struct.pack("<HB", index, sub) + data + bytes(n)
-    bus.send(can.Message(arbitration_id=SDO_RX + node, data=frame, is_extended_id=False))
+    _request(bus, node, bytes([cmd]) + struct.pack("<HB", index, sub) + data + bytes(n))
     end = time.monotonic() + timeout
-    while (left := end - time.monotonic()) > 0:
-        msg = bus.recv(timeout=left)
-        if msg is None or msg.arbitration_id != SDO_TX + node or len(msg.data) < 8:
-            continue
-        if struct.unpack_from("<HB", msg.data, 1) != (index, sub):
-            continue
-        if msg.data[0] == 0x60:
-            return
-        if msg.data[0] == 0x80:
-            code = struct.unpack_from("<I", msg.data, 4)[0]
-            raise SdoAbort(f"node {node}: SDO write 0x{index:04X}:{sub} aborted 0x{code:08X}")
-    raise SdoAbort(f"node {node}: no answer to SDO write 0x{index:04X}:{sub} in {timeout} s")
-
-
-def _answer(bus: can.BusABC, node: int, end: float, what: str) -> bytes:
-    """The next SDO answer of ``node`` (8 bytes) before ``end``; an abort raises."""
-    while (left := end - time.monotonic()) > 0:
-        msg = bus.recv(timeout=left)
-        if msg is None or msg.arbitration_id != SDO_TX + node or len(msg.data) < 8:
-            continue
-        if msg.data[0] == 0x80:
-            code = struct.unpack_from("<I", msg.data, 4)[0]
-            raise SdoAbort(f"node {node}: SDO read {what} aborted 0x{code:08X}")
-        return bytes(msg.data)
-    raise SdoAbort(f"node {node}: no answer to SDO read {what}")
+    what = f"write 0x{index:04X}:{sub}"
+    while _answer(bus, node, end, what, timeout, (index, sub))[0] != 0x60:
+        pass  # another answer about this object: not the confirmation
 
 
 def sdo_upload(bus: can.BusABC, node: int, index: int, sub: int, timeout: float = 0.5) -> bytes:
     """Upload ``index:sub``: its bytes (expedited, or segment by segment), else SdoAbort."""
     if not 1 <= node <= 127:
         raise ValueError(f"node id must be 1..127, got {node}")
-    what = f"0x{index:04X}:{sub}"
+    what = f"read 0x{index:04X}:{sub}"
     end = time.monotonic() + timeout
-    send = bus.send
-    send(can.Message(arbitration_id=SDO_RX + node, is_extended_id=False,
-                     data=bytes([0x40]) + struct.pack("<HB", index, sub) + bytes(4)))
-    while True:
-        d = _answer(bus, node, end, what)
-        if d[0] & 0xE0 == 0x40 and struct.unpack_from("<HB", d, 1) == (index, sub):
-            break  # the initiate answer (an answer to something else is skipped)
+    _request(bus, node, bytes([0x40]) + struct.pack("<HB", index, sub) + bytes(4))
+    while (d := _answer(bus, node, end, what, timeout, (index, sub)))[0] & 0xE0 != 0x40:
+        pass  # not the initiate answer
     cmd = d[0]
     if cmd & 0x02:  # expedited; the size in bits 2-3 when bit 0 is set
         return d[4:8 - ((cmd >> 2) & 0x3)] if cmd & 0x01 else d[4:8]
@@ -89,17 +84,16 @@ def sdo_upload(bus: can.BusABC, node: int, index: int, sub: int, timeout: float 
     out = bytearray()
     toggle = 0
     while True:
-        send(can.Message(arbitration_id=SDO_RX + node, is_extended_id=False,
-                         data=bytes([0x60 | toggle]) + bytes(7)))
-        d = _answer(bus, node, end, what)
+        _request(bus, node, bytes([0x60 | toggle]) + bytes(7))
+        d = _answer(bus, node, end, what, timeout)
         if d[0] & 0xE0 != 0x00 or d[0] & 0x10 != toggle:
-            raise SdoAbort(f"node {node}: SDO read {what}: unexpected segment 0x{d[0]:02X}")
+            raise SdoAbort(f"node {node}: SDO {what}: unexpected segment 0x{d[0]:02X}")
         out += d[1:8 - ((d[0] >> 1) & 0x7)]
         if d[0] & 0x01:  # the last segment
             break
         toggle ^= 0x10
     if size is not None and len(out) != size:
-        raise SdoAbort(f"node {node}: SDO read {what}: {len(out)} bytes, announced {size}")
+        raise SdoAbort(f"node {node}: SDO {what}: {len(out)} bytes, announced {size}")
     return bytes(out)
 
 
