@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import math
+import os
 import threading
 import time
 import warnings
@@ -655,6 +656,50 @@ def test_realtime_clock_keeps_its_deadlines_at_the_phase_it_chose() -> None:
     assert unaligned.phase_ns is None
 
 
+_RESERVE = """
+import json, os, threading
+from gimbal_rt.cycle.clock import reserve_cpu
+before = threading.Thread(target=threading.Event().wait, daemon=True)
+before.start()  # a thread that exists before the reservation (as the BLAS workers do)
+r = reserve_cpu("last")
+seen = {}
+t = threading.Thread(target=lambda: seen.update(born=sorted(os.sched_getaffinity(0))))
+t.start(); t.join()
+tasks = {tid: sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir("/proc/self/task")}
+r.release()
+back = sorted(os.sched_getaffinity(before.native_id))
+print(json.dumps({"cpu": r.cpu, "others": sorted(r.others), "tasks": tasks, "back": back,
+                  **seen}))
+"""
+
+
+def test_reserve_cpu_moves_every_thread_off_the_cycles_cpu_and_back() -> None:
+    """realtime.cpu "last" (a child process: it moves every thread of its process): the
+    highest CPU this process may use (os.sched_getaffinity, not the code under test) is kept
+    free: the threads there before and the calling one move to the others, a thread started
+    later is born there, and ``release`` gives them all back; a CPU not allowed is refused
+    naming the allowed ones."""
+    import json
+    import subprocess
+    import sys
+
+    from gimbal_rt.cycle.clock import reserve_cpu
+
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        pytest.skip("one CPU: nothing to keep free")
+    r = subprocess.run([sys.executable, "-c", _RESERVE], capture_output=True, text=True,
+                       timeout=60, check=True)
+    got = json.loads(r.stdout)
+    assert got["cpu"] == allowed[-1] and got["others"] == allowed[:-1]
+    assert all(cpus == allowed[:-1] for cpus in got["tasks"].values()), got
+    assert got["born"] == allowed[:-1] and got["back"] == allowed
+    assert reserve_cpu(None).cpu is None and not reserve_cpu(None).others
+    with pytest.raises(ValueError, match=r"realtime.cpu 4096: not one of the CPUs this "
+                                         r"process may use \(0"):
+        reserve_cpu(4096)
+
+
 def test_sinks_idle_is_called_once_per_cycle_after_the_row() -> None:
     """Sinks hand over to their threads in ``idle`` (after the cycle's work), never in the
     middle of it: the order of the calls the cycle makes."""
@@ -681,6 +726,44 @@ def test_sinks_idle_is_called_once_per_cycle_after_the_row() -> None:
     idles = [i for i, x in enumerate(calls) if x == "idle"]
     assert all(r < i for r, i in zip(rows, idles, strict=True))
     assert "event" in calls and calls[-1] == "idle"
+
+
+def test_helper_gate_raises_each_helper_thread_once_to_its_priority() -> None:
+    """``priority``: a helper thread that waits at the gate runs SCHED_FIFO at that priority
+    from then on (read back with os.sched_getscheduler / sched_getparam: the kernel's word);
+    the thread that made the gate, which never waited, keeps its policy; an out-of-range
+    priority is refused."""
+    from gimbal_rt.cycle.clock import HelperGate
+
+    with pytest.raises(ValueError, match=r"helper priority: expected 1..99, got 0"):
+        HelperGate(RealtimeClock(0.01), lambda: 0, priority=0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except PermissionError:
+        pytest.skip("SCHED_FIFO not permitted here")
+    clock = RealtimeClock(0.01, lock_memory=False, switch_interval=None, warn=lambda m: None,
+                          align=False)
+    gate = HelperGate(clock, lambda: 0, priority=3)
+    seen: dict[str, Any] = {}
+
+    def helper() -> None:
+        gate.wait()
+        gate.wait()
+        seen["policy"] = os.sched_getscheduler(0)
+        seen["priority"] = os.sched_getparam(0).sched_priority
+        seen["tid"] = threading.get_native_id()
+
+    clock.start()
+    try:
+        t = threading.Thread(target=helper)
+        t.start()
+        t.join(10)
+    finally:
+        clock.stop()
+    assert seen["policy"] == os.SCHED_FIFO and seen["priority"] == 3, seen
+    assert gate.raised == {seen["tid"]}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
 def test_helper_gate_keeps_helper_work_out_of_the_cycles_wake_up() -> None:

@@ -3,6 +3,7 @@ kind of wrong key refused as ``FILE: key: what`` before anything starts."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -22,11 +23,15 @@ def _load(tmp_path: Path, text: str) -> ServiceConfig:
     return load_config(p)
 
 
-def test_shipped_file_is_the_defaults_but_for_the_log_folder() -> None:
+def test_shipped_file_is_the_defaults_but_for_the_log_folder_and_the_cycles_cpu() -> None:
+    """The installed service (one per gateway) keeps the last CPU for its cycle; a service
+    started without a file pins nothing (several on one machine, the tests)."""
     shipped = load_config(SHIPPED)
     builtin = load_config(None)
     assert shipped.log.directory == "/var/log/gimbal-rt"
-    assert replace(shipped, source=builtin.source, log=builtin.log) == builtin
+    assert shipped.realtime.cpu == "last" and builtin.realtime.cpu is None
+    assert replace(shipped, source=builtin.source, log=builtin.log,
+                   realtime=replace(shipped.realtime, cpu=None)) == builtin
     assert builtin.id == "g1" and builtin.key_prefix == "gimbal/g1"
     assert builtin.zenoh.listen == ("tcp/127.0.0.1:7447",) and not builtin.zenoh.scouting
     assert builtin.state_hz == 50.0 and builtin.state_every == 20
@@ -111,6 +116,8 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     ("[realtime]\npriority = 120", "realtime.priority: expected 0..99"),
     ("[realtime]\ncpu_dma_latency_us = -2", "realtime.cpu_dma_latency_us: expected -1.."),
     ("[realtime]\nalign = 'yes'", "realtime.align: expected true or false"),
+    ("[realtime]\ncpu = 'first'", 'realtime.cpu: expected a CPU number, -1 or "last"'),
+    ("[realtime]\ncpu = -2", "realtime.cpu: expected -1..1023"),
     ("[realtime]\ncpu_dma_latency_us = 'low'", "realtime.cpu_dma_latency_us: expected an int"),
     ("[fieldbus]\nperiod = 0.5", "fieldbus.period: expected"),
     ("[rates]\nstate_hz = 900\n[fieldbus]\nperiod = 0.002", "rates.state_hz: 900 Hz is faster"),
@@ -164,3 +171,20 @@ def test_run_refuses_a_bad_config_in_one_line(tmp_path: Path) -> None:
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0, r.stderr
     assert f"{bad}: zenoh.lisen: unknown key" in r.stderr
+
+
+def test_run_refuses_a_cpu_it_may_not_use_in_one_line_before_opening_anything(
+        tmp_path: Path) -> None:
+    """realtime.cpu names a CPU this process may not run on (os.sched_getaffinity): one line,
+    exit 2, before zenoh or the bus are opened (neither is reachable here: nothing waits)."""
+    cfg = tmp_path / "cpu.toml"
+    cfg.write_text('[realtime]\ncpu = 1023\n[log]\nenabled = false\n[bus]\n'
+                   'interface = "udp_multicast"\n[zenoh]\nmode = "client"\n'
+                   'connect = ["tcp/127.0.0.1:9"]\nlisten = []\n')
+    r = subprocess.run([sys.executable, "-m", "gimbal_rt.cli", "run", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    allowed = ", ".join(map(str, sorted(os.sched_getaffinity(0))))
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert r.stderr.strip() == (f"gimbal-rt run: error: realtime.cpu 1023: not one of the CPUs "
+                                f"this process may use ({allowed})"), r.stderr
+    assert r.stdout == "", r.stdout

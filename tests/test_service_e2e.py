@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import json
 import math
+import os
 import re
 import signal
 import socket
@@ -79,6 +80,35 @@ def _until(pred: Any, timeout: float, step: float = 0.02) -> bool:
     return False
 
 
+def _cpus(text: str) -> list[int]:
+    """A kernel CPU list ("0-2,5") as numbers."""
+    out: list[int] = []
+    for part in text.strip().split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def _affinity(pid: int) -> dict[str, Any]:
+    """Where the kernel lets each thread of ``pid`` and of its child processes run
+    (/proc/PID/task/TID/status, Cpus_allowed_list), by thread name."""
+    threads: list[tuple[str, list[int]]] = []
+    children: list[int] = []
+    for tid in sorted(Path(f"/proc/{pid}/task").iterdir()):
+        fields = dict(line.split(":\t", 1) for line in (tid / "status").read_text().splitlines()
+                      if ":\t" in line)
+        threads.append((fields["Name"], _cpus(fields["Cpus_allowed_list"])))
+        children += [int(c) for c in (tid / "children").read_text().split()]
+    kids = {}
+    for c in children:
+        st = Path(f"/proc/{c}/status").read_text()
+        policy = int(Path(f"/proc/{c}/stat").read_text().rsplit(")", 1)[1].split()[38])
+        kids[Path(f"/proc/{c}/cmdline").read_text().replace("\0", " ")[-40:]] = {
+            "cpus": _cpus(st.split("Cpus_allowed_list:\t", 1)[1].splitlines()[0]),
+            "policy": policy}  # proc(5) stat field 41: 0 SCHED_OTHER, 5 SCHED_IDLE
+    return {"threads": threads, "children": kids}
+
+
 def driver(out: Path) -> None:
     work = out.parent
     log = work / "processes.log"
@@ -96,6 +126,7 @@ def driver(out: Path) -> None:
         directory = "{work / 'logs'}"
         [realtime]
         priority = 80
+        cpu = "last"
         # The drives' SYNC watchdog (1.5 periods) and the 3-in-a-row limits are for a real-time
         # host. In a user namespace on a shared 2-core VM, without SCHED_FIFO, the loop and the
         # emulator stall for milliseconds now and then (and a loaded VM may not hold 1 kHz at
@@ -127,6 +158,7 @@ def driver(out: Path) -> None:
         step("ready", ok=svc.wait_line("ready:", 30))
         if not res["ready"]["ok"]:
             return
+        step("affinity", **_affinity(svc.p.pid))
         session = zenoh_client(port)
         states: list[dict[str, Any]] = []
         events: list[dict[str, Any]] = []
@@ -228,6 +260,20 @@ def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
     why = json.dumps(res, indent=1)[:6000] + "\n" + logs[-4000:]
     assert res["emulator_up"]["ok"] and res["ready"]["ok"], why
     assert res["state_flows"]["ok"], why
+    # realtime.cpu "last": the cycle's thread alone on the highest CPU this process may use,
+    # every other thread and the log writer off it (one CPU: nothing moves, all share it)
+    allowed = sorted(os.sched_getaffinity(0))
+    last, threads = allowed[-1], res["affinity"]["threads"]
+    if len(allowed) > 1:
+        assert [c for _n, c in threads].count([last]) == 1, why
+        assert all(last not in c for _n, c in threads if c != [last]), why
+        assert len(threads) >= 5, why  # the main thread, the cycle, zenoh's and ours
+        kids = res["affinity"]["children"]
+        writer = [v for k, v in kids.items() if "gimbal_rt.log.writer" in k]
+        assert len(writer) == 1 and writer[0]["policy"] == os.SCHED_OTHER, why  # not starved
+        assert all(last not in v["cpus"] for v in kids.values()), why
+        said = f"realtime: the cycle on CPU {last} alone"
+        assert any(s.startswith(said) for s in res["service_output"]), why
     # a goal: accepted with its planned arrival, reached within 0.5 deg (measured pose)
     g = res["goal"]
     assert g["reply"]["ok"] is True and g["reply"]["id"] == "first", why

@@ -51,13 +51,15 @@ import gc
 import os
 import struct
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 __all__ = ["Clock", "HelperGate", "LockstepClock", "RealtimeClock", "TimingStats",
-           "HIST_BINS_US", "quiet_phase", "spin_gaps"]
+           "CpuReservation", "HIST_BINS_US", "quiet_phase", "reserve_cpu", "spin_gaps"]
 
 #: Histogram bins: 1 us wide from 0 to HIST_BINS_US us; longer values go to an overflow bin
 #: (their maximum is kept exactly).
@@ -347,6 +349,58 @@ class RealtimeClock:
         return late * 1e-9
 
 
+@dataclass(frozen=True)
+class CpuReservation:
+    """What :func:`reserve_cpu` did: the cycle's CPU (None: none reserved), the CPUs left to
+    the rest (empty: nothing moved), and those the process had before (for :meth:`release`)."""
+
+    cpu: int | None
+    others: frozenset[int]
+    allowed: frozenset[int]
+
+    def release(self) -> None:
+        """Every thread of the process back on the CPUs it had before."""
+        if self.others:
+            _all_threads_to(self.allowed)
+
+
+def _all_threads_to(cpus: frozenset[int]) -> None:
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except ProcessLookupError:
+            pass  # ended meanwhile
+
+
+def reserve_cpu(cpu: int | str | None) -> CpuReservation:
+    """Keep CPU ``cpu`` for the cycle alone (``"last"``: the highest the process may use;
+    None: nothing reserved).
+
+    Every thread of the process moves to the other CPUs (those there already, e.g. the BLAS
+    libraries' workers, and the calling one), so every thread and process started from then on
+    (zenoh's, the publisher, the log writer) is born there; the cycle's thread moves itself to
+    ``cpu`` (:class:`RealtimeClock` ``cpu``). Why: a thread woken on the cycle's CPU costs it a
+    rescheduling interrupt, which delays its spin like any interrupt (a VM exit here) even when
+    the woken thread does not run there; measured under a goal flood (10,000 puts/s):
+    1,000-1,500 rescheduling interrupts/s on the cycle's CPU with only the cycle pinned, 11-17/s
+    with the rest kept off it (/proc/interrupts RES). With one CPU only, nothing moves (the
+    rest shares it: ``others`` empty).
+
+    ValueError: ``cpu`` is not one the process may use (the message names them). OSError from
+    the kernel goes to the caller."""
+    allowed = frozenset(os.sched_getaffinity(0))
+    if cpu is None:
+        return CpuReservation(None, frozenset(), allowed)
+    chosen = max(allowed) if cpu == "last" else cpu
+    if not isinstance(chosen, int) or chosen not in allowed:
+        raise ValueError(f"realtime.cpu {cpu!r}: not one of the CPUs this process may use "
+                         f"({', '.join(map(str, sorted(allowed)))})")
+    others = allowed - {chosen}
+    if others:
+        _all_threads_to(others)
+    return CpuReservation(chosen, others, allowed)
+
+
 def spin_gaps(seconds: float, gap_ns: int = ALIGN_GAP_NS) -> list[int]:
     """Spin for ``seconds`` reading CLOCK_MONOTONIC; the times (ns) at which a read came more
     than ``gap_ns`` after the one before: where something took the CPU (an interrupt)."""
@@ -408,15 +462,31 @@ class HelperGate:
     behind by more than ``work_s`` (a stall, a start-up), and never more than once a call: it
     cannot block a helper for long. ``next_cycle``: the index of the cycle due next
     (``Cycle.k``).
+
+    ``priority``: the SCHED_FIFO priority a helper thread takes at its first :meth:`wait`
+    (None: its policy is left alone; the service gives 1, the lowest, when the cycle runs
+    SCHED_FIFO). Why: a helper that holds the GIL and is preempted by ordinary load on its CPU
+    (a goal flood's zenoh receive threads, any other process) keeps the GIL, and the cycle
+    waits, after its wake-up, until that helper runs again: measured under a flood of 10,000
+    goal puts/s, 23-36 late cycles in 15,000 whose wake-up waited for the GIL (a second
+    voluntary context switch inside ``wait``) with the helpers under normal scheduling, 2-8 at
+    priority 1. Their work is bounded by what the cycle produces (its events, its state rate),
+    so they cannot starve that CPU's ordinary threads.
     """
 
     def __init__(self, clock: RealtimeClock, next_cycle: Callable[[], int],
-                 need_s: float = 200e-6, work_s: float = 600e-6, max_units: int = 3) -> None:
+                 need_s: float = 200e-6, work_s: float = 600e-6, max_units: int = 3,
+                 priority: int | None = None) -> None:
+        if priority is not None and not 1 <= priority <= 99:
+            raise ValueError(f"helper priority: expected 1..99, got {priority!r}")
         self._clock = clock
         self._next = next_cycle
         self.need_ns = round(need_s * 1e9)
         self.max_units = max_units
         self.work_ns = round(work_s * 1e9)
+        self.priority = priority
+        #: Native ids of the threads raised to ``priority`` (or refused: tried once each).
+        self.raised: set[int] = set()
         #: Waits made so far (for the curious; not on any path that matters).
         self.waits = 0
 
@@ -427,6 +497,8 @@ class HelperGate:
         c = self._clock
         if not c.started:
             return
+        if self.priority is not None and threading.get_native_id() not in self.raised:
+            self._raise()
         room = c.deadline_ns(self._next()) - c.spin_ns - time.monotonic_ns()
         if room >= self.need_ns * min(max(units, 1), self.max_units):
             return
@@ -434,6 +506,13 @@ class HelperGate:
         if pause > 0:
             self.waits += 1
             time.sleep(pause * 1e-9)
+
+    def _raise(self) -> None:
+        self.raised.add(threading.get_native_id())
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority or 1))
+        except OSError:
+            pass  # not permitted: the cycle's own priority was refused too, and warned about
 
 
 def _why(exc: BaseException) -> str:

@@ -47,7 +47,9 @@ class LogConfig:
     """``path``: the file (with rotation, the first of ``NAME-0000.mcap``, ``NAME-0001.mcap``..).
     ``metadata``: the Metadata record ``gimbal_rt`` (strings), repeated in every rotated file.
     ``time_base_ns``: log time of cycle 0 (0 for a simulation; the service's start, Unix ns).
-    ``rotate_bytes`` / ``rotate_s``: start a new file past this size / span of cycle time."""
+    ``rotate_bytes`` / ``rotate_s``: start a new file past this size / span of cycle time.
+    ``idle``: the writer process runs SCHED_IDLE (false: normal scheduling, for a service that
+    keeps its cycle's CPU for itself, gimbal_rt.cycle.clock.reserve_cpu)."""
 
     path: str
     metadata: Mapping[str, str] = field(default_factory=dict)
@@ -60,6 +62,7 @@ class LogConfig:
     compression: str = "zstd"
     rotate_bytes: int | None = None
     rotate_s: float | None = None
+    idle: bool = True  # the writer process at SCHED_IDLE (see _child_main)
 
     def __post_init__(self) -> None:
         if self.compression not in ("zstd", "lz4", "none"):
@@ -330,16 +333,21 @@ def _child_main() -> int:
     # Below everything: SCHED_IDLE runs the writer only on CPU time nobody else wants. A nice
     # level is not enough on two cores: a niced writer still takes its share from the service's
     # normal-priority threads, and one of them preempted while it holds the GIL keeps the
-    # real-time cycle thread waiting (measured: lateness p99 9x with a nice-10 writer).
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (OSError, AttributeError):
-        try:
-            os.nice(19)
-        except OSError:
-            pass
+    # real-time cycle thread waiting (measured: lateness p99 9x with a nice-10 writer). With
+    # the cycle's CPU reserved (LogConfig.idle false) the writer cannot run there, the helpers
+    # that hold the GIL run SCHED_FIFO, and it stays at normal scheduling: SCHED_IDLE starved
+    # it on the other CPUs when they were busy (the fault campaign's fuzz row: 58,615 of 83,938
+    # rows dropped, counted; none at normal scheduling).
     stdin = sys.stdin.buffer
     cfg, rows_name, rows_cap, width, frames_name, frames_cap, parent = pickle.load(stdin)
+    if cfg.idle:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (OSError, AttributeError):
+            try:
+                os.nice(19)
+            except OSError:
+                pass
     rows = RowRing(rows_cap, width, name=rows_name)
     frames = RowRing(frames_cap, FRAME_WIDTH, name=frames_name)
     for ring in (rows, frames):  # the parent owns the memory: our tracker must not unlink it

@@ -21,9 +21,11 @@ Sections (all optional; the defaults are those of the shipped file):
 - ``[controller]``: ``mode`` (lpv | lpv-ftc), ``feedforward`` (true), ``gains`` (file);
 - ``[planner]``: gimbal_rt.planner.PlannerConfig keys;
 - ``[log]``: ``enabled``, ``directory``, ``rotate_mb``, ``rotate_s``;
-- ``[realtime]``: ``priority`` (SCHED_FIFO 1..99, 0: none), ``cpu`` (-1: any),
-  ``lock_memory``, ``cpu_dma_latency_us`` (the PM QoS wake-up latency held while running, as
-  cyclictest does: 0 keeps the CPUs out of idle states that are slow to leave; -1: leave it),
+- ``[realtime]``: ``priority`` (SCHED_FIFO 1..99, 0: none), ``cpu`` (the cycle's CPU, its
+  alone: the service's other threads and processes are kept off it; ``"last"``: the highest
+  CPU the service may use; -1: any, nothing pinned), ``lock_memory``, ``cpu_dma_latency_us``
+  (the PM QoS wake-up latency held while running, as cyclictest does: 0 keeps the CPUs out
+  of idle states that are slow to leave; -1: leave it),
   ``align`` (deadlines at the phase the kernel's periodic interrupts leave alone, found at
   start: gimbal_rt.cycle.clock; true);
 - ``[fieldbus]``: ``period`` (s between SYNCs), ``heartbeat_ms``, ``timeout``,
@@ -40,7 +42,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from gimbal_rt.model.params import read_toml
 from gimbal_rt.planner import PlannerConfig
@@ -103,7 +105,9 @@ class LogSection:
 @dataclass(frozen=True)
 class RealtimeSection:
     priority: int | None = 80  # SCHED_FIFO priority; None: normal scheduling
-    cpu: int | None = None  # pin the cycle's thread to this CPU; None: any
+    #: The cycle's CPU, kept for it alone (gimbal_rt.cycle.clock.reserve_cpu); "last": the
+    #: highest the service may use; None: any, nothing pinned.
+    cpu: int | Literal["last"] | None = None
     lock_memory: bool = True
     cpu_dma_latency_us: int | None = 0  # PM QoS held while running; None: leave it
     align: bool = True  # deadlines away from the periodic interrupts (gimbal_rt.cycle.clock)
@@ -359,9 +363,15 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
     t = c.table(data, "realtime", ("priority", "cpu", "lock_memory", "cpu_dma_latency_us",
                                    "align"))
     prio = c.int_(t, "priority", "realtime", 80, 0, 99)
-    cpu = c.int_(t, "cpu", "realtime", -1, -1, 1023)
+    cpu: int | Literal["last"] = "last"
+    if t.get("cpu") != "last":
+        if isinstance(t.get("cpu"), str):
+            raise c.err("realtime.cpu", f'expected a CPU number, -1 or "last", got '
+                                        f'{t["cpu"]!r}')
+        cpu = c.int_(t, "cpu", "realtime", -1, -1, 1023)
     dma = c.int_(t, "cpu_dma_latency_us", "realtime", 0, -1, 2_000_000_000)
-    realtime = RealtimeSection(priority=prio or None, cpu=None if cpu < 0 else cpu,
+    realtime = RealtimeSection(priority=prio or None,
+                               cpu=None if cpu != "last" and cpu < 0 else cpu,
                                lock_memory=c.flag(t, "lock_memory", "realtime", True),
                                cpu_dma_latency_us=None if dma < 0 else dma,
                                align=c.flag(t, "align", "realtime", True))

@@ -32,7 +32,7 @@ from typing import Any
 
 from gimbal_rt.control.controller import ControllerConfig
 from gimbal_rt.control.ipd import IpdConfig
-from gimbal_rt.cycle.clock import HelperGate, RealtimeClock
+from gimbal_rt.cycle.clock import HelperGate, RealtimeClock, reserve_cpu
 from gimbal_rt.cycle.cycle import Cycle
 from gimbal_rt.cycle.inbox import GoalInbox
 from gimbal_rt.cycle.spec import CycleSpec
@@ -192,6 +192,17 @@ class Service:
         spec = build_spec(cfg, gains)
         if cfg.log.enabled:
             _check_folder(Path(cfg.log.directory))
+        # ---- the cycle's CPU, its alone: every thread there is moves off it first, so that
+        # all started from here on (zenoh's threads, the helpers, the log writer) is born off it
+        cpus = reserve_cpu(cfg.realtime.cpu)  # ValueError: no such CPU (one line)
+        cpu = cpus.cpu
+        self._closing("cpu affinity", cpus.release)
+        if cpus.others:
+            self._out(f"realtime: the cycle on CPU {cpu} alone; the service's other threads "
+                      f"and processes on CPU {_cpu_list(cpus.others)}")
+        elif cpu is not None:
+            self._warn(f"realtime.cpu: CPU {cpu} is the only one; the service's other threads "
+                       "share it with the cycle")
         notifier = Notifier()
         self._closing("notify", notifier.close)
 
@@ -243,13 +254,14 @@ class Service:
             log_sink = RotatingMcapSink(cfg.log.directory, prefix=f"gimbal-{cfg.id}",
                                         rotate_bytes=int(cfg.log.rotate_mb * 1e6),
                                         rotate_s=cfg.log.rotate_s, dt=cfg.fieldbus.period,
+                                        idle=not cpus.others,
                                         metadata=_log_metadata(spec, cfg, hardware))
             sinks.append(log_sink)
             hardware.frame_tap = log_sink.frame_tap
         watchdog = Watchdog(notifier)
         sinks.append(_WatchdogSink(watchdog.kick, _test_hang(self._warn)))
         clock = RealtimeClock(cfg.fieldbus.period, priority=cfg.realtime.priority,
-                              cpu=cfg.realtime.cpu, lock_memory=cfg.realtime.lock_memory,
+                              cpu=cpu, lock_memory=cfg.realtime.lock_memory,
                               cpu_dma_latency_us=cfg.realtime.cpu_dma_latency_us,
                               align=cfg.realtime.align, warn=self._warn)
         cycle = Cycle(spec, hardware, clock, sinks, inbox)
@@ -265,8 +277,10 @@ class Service:
                      echo=self._echo, echo_line=self._out)
         # The helper threads' bursts (a goal's events echoed, published, logged) keep out of
         # the cycle's wake-up (measured: without, a goal every 100 ms moved lateness p99 from
-        # 23-26 to 33-38 us).
-        gate = HelperGate(clock, lambda: cycle.k)
+        # 23-26 to 33-38 us), and run SCHED_FIFO 1 when the cycle runs SCHED_FIFO: not
+        # preempted by ordinary load while they hold the GIL (HelperGate "priority").
+        gate = HelperGate(clock, lambda: cycle.k,
+                          priority=1 if cfg.realtime.priority is not None else None)
         io.gate = gate
         if log_sink is not None:
             log_sink.gate = gate
@@ -370,6 +384,10 @@ def _test_hang(warn: Callable[[str], None]) -> threading.Event | None:
 
 class _Stopped(Exception):
     """SIGTERM / SIGINT arrived during start-up."""
+
+
+def _cpu_list(cpus: frozenset[int]) -> str:
+    return ", ".join(map(str, sorted(cpus)))
 
 
 def _check_folder(path: Path) -> None:
