@@ -57,6 +57,15 @@ GOALS = ({"target": [1.0, 1.0, 0.5], "tilt": 0.1, "arrive": 1.0},
          {"target": [1.0, -0.5, 0.2], "tilt": -0.1, "arrive": 1.0})
 SETTLE_S = 0.5  # s at the start of a window not counted (the last window's backlog drains)
 SETTINGS = ("quiet", "loaded", "flood")
+#: The CPUs of the installed service (deploy/gimbal-rt.toml ``realtime.cpu = "last"``): its
+#: cycle alone on the last CPU, everything else on the others. The drives' emulator, the
+#: flooder and this driver (its zenoh client, its readers) stand for other machines: they run
+#: on the others too (main() moves this process there; its children are born there), so what
+#: reaches the cycle's CPU is what would reach it on a gateway. cyclictest and the transport's
+#: floor measure on the cycle's CPU.
+CPUS = sorted(os.sched_getaffinity(0))
+CYCLE_CPU = CPUS[-1]
+OTHER_CPUS = set(CPUS[:-1]) or {CYCLE_CPU}
 
 
 def _emulator(priority: int) -> list[str]:
@@ -64,6 +73,12 @@ def _emulator(priority: int) -> list[str]:
     real drives (hardware) do, instead of waiting for a shared VM's scheduler; what is measured
     is then the service's loop, not the emulator's turn on the CPU."""
     return ["chrt", "-f", str(max(1, priority)), str(BIN / "drive-emulator")]
+
+
+def _all_cpus(argv: list[str]) -> list[str]:
+    """``argv`` on every CPU (a child of this driver is born on the others only): the service
+    reserves its cycle's CPU itself, the lockstep pair uses them all."""
+    return ["taskset", "-c", ",".join(map(str, CPUS)), *argv]
 
 
 class Rig:
@@ -92,7 +107,7 @@ def service_rig(run_dir: Path, tag: str, channel: str, config: Path,
     rig: Rig | None = None
     try:
         time.sleep(1.0)  # the emulator's nodes boot before the master looks for them
-        svc = Proc([str(BIN / "gimbal-rt"), "run", "--config", str(config)],
+        svc = Proc(_all_cpus([str(BIN / "gimbal-rt"), "run", "--config", str(config)]),
                    f"{tag}-service", run_dir)
         svc.wait_ready(ready_s)
         rig = Rig(svc, client())
@@ -224,15 +239,17 @@ def query_status(session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]
 
 
 def service_config(tmp: Path, channel: str, priority: int) -> Path:
-    """The shipped defaults but for the bus, the log folder, (explicitly) the priority, and
-    the stop policy: this benchmark measures the loop's timing over whole runs, so overruns and
-    late TPDOs are counted, not stops, and the drives' 1.5-period SYNC watchdog is off (this
-    VM stalls for milliseconds, cyclictest's max shows it too). The stops themselves are tested
+    """The installed file's settings (deploy/gimbal-rt.toml: the defaults, the cycle's CPU
+    "last") but for the bus, the log folder, (explicitly) the priority, and the stop policy:
+    this benchmark measures the loop's timing over whole runs, so overruns and late TPDOs are
+    counted, not stops, and the drives' 1.5-period SYNC watchdog is off (this VM stalls for
+    milliseconds, cyclictest's max shows it too). The stops themselves are tested
     in tests/test_cycle.py, tests/test_master_health.py and the fault campaign."""
     path = tmp / "gimbal-rt.toml"
     path.write_text(f'id = "{GIMBAL}"\n[bus]\ninterface = "udp_multicast"\n'
                     f'channel = "{channel}"\n[zenoh]\nlisten = ["{ENDPOINT}"]\n'
                     f'[log]\ndirectory = "{tmp / "log"}"\n[realtime]\npriority = {priority}\n'
+                    'cpu = "last"\n'
                     '[health]\nmissed_tpdo = 50\noverruns = 0\n[fieldbus]\nsync_watchdog = false\n')
     return path
 
@@ -387,7 +404,7 @@ def _log_lateness(folder: Path, windows: list[dict[str, Any]]) -> dict[str, list
 def transport_floor(cycles: int, priority: int) -> dict[str, Any]:
     """udp_floor.py: the udp_multicast round trip between two processes, python-can only."""
     r = subprocess.run([sys.executable, str(Path(__file__).with_name("udp_floor.py")),
-                        str(cycles), str(priority), "239.74.163.6"], cwd=ROOT,
+                        str(cycles), str(priority), "239.74.163.6", str(CYCLE_CPU)], cwd=ROOT,
                        capture_output=True, text=True, timeout=60 + 3 * cycles * 1e-3)
     if r.returncode != 0:
         return {"error": f"udp_floor.py: exit {r.returncode}: {r.stderr.strip()[-300:]}"}
@@ -406,14 +423,15 @@ def _lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
     channel = "239.74.163.8"
     run_dir = tmp / "lockstep"
     run_dir.mkdir()
-    emu = Proc([str(BIN / "drive-emulator"), "-i", "udp_multicast", "-c", channel,
-                "--scenario", scenario], "lockstep-emulator", run_dir)
+    emu = Proc(_all_cpus([str(BIN / "drive-emulator"), "-i", "udp_multicast", "-c", channel,
+                          "--scenario", scenario]), "lockstep-emulator", run_dir)
     try:
         time.sleep(1.0)
         summary = run_dir / "summary.json"
         t0 = time.monotonic()
-        r = subprocess.run([str(BIN / "gimbal-rt"), "sim", scenario, "--bus", "external",
-                            "-i", "udp_multicast", "-c", channel, "--summary", str(summary)],
+        r = subprocess.run(_all_cpus([str(BIN / "gimbal-rt"), "sim", scenario, "--bus",
+                                      "external", "-i", "udp_multicast", "-c", channel,
+                                      "--summary", str(summary)]),
                            cwd=ROOT, capture_output=True, text=True, timeout=600)
         wall = time.monotonic() - t0
         if r.returncode != 0:
@@ -429,11 +447,13 @@ def _lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
 
 
 def main(plan: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {"plan": plan}
+    out: dict[str, Any] = {"plan": plan, "cpus": {"cycle": CYCLE_CPU,
+                                                  "others": sorted(OTHER_CPUS)}}
+    os.sched_setaffinity(0, OTHER_CPUS)  # before any thread of this process (CPUS above)
     with tempfile.TemporaryDirectory(prefix="gimbal-bench-") as d:
         tmp = Path(d)
-        out["cyclictest"] = run_cyclictest(int(plan["main_s"] * 1000), plan["priority"]
-                                           ).as_dict()
+        out["cyclictest"] = run_cyclictest(int(plan["main_s"] * 1000), plan["priority"],
+                                           cpu=CYCLE_CPU).as_dict()
         out["transport"] = transport_floor(int(plan["main_s"] * 1000), int(plan["priority"]))
         prio = int(plan["priority"])
         out["main"] = service_run(tmp, plan["main_s"], "main", prio)

@@ -22,7 +22,10 @@ Budgets (issue [R]), the figures from the service's own ``status`` (docs/design.
   real time.
 
 The emulated drives run under SCHED_FIFO one below the service (real drives answer a SYNC in
-hardware, not when a shared VM schedules them). Printed beside the status figures: the
+hardware, not when a shared VM schedules them). CPUs as installed (deploy/gimbal-rt.toml
+``realtime.cpu = "last"``): the service's cycle alone on the last CPU, cyclictest and the
+transport floor's pinger there too; the emulator, the flooder and the driver, which stand for
+other machines, on the others (rt_service.py ``CPUS``). Printed beside the status figures: the
 service's process CPU per cycle (/proc: the clock's spin and the bus wait included).
 The session (rt_service.py) runs once per module; each budget is its own test.
 """

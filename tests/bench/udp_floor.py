@@ -1,8 +1,8 @@
 """The floor of the two-process udp_multicast transport: a SYNC-like ping answered by three
 frames, python-can only (no project code), at the service's priority and period.
 
-Run as ``python udp_floor.py CYCLES PRIORITY CHANNEL`` inside the benchmark's private network
-namespace (rt.in_netns); prints one JSON object: round-trip figures (us) and how many round
+Run as ``python udp_floor.py CYCLES PRIORITY CHANNEL [CPU]`` inside the benchmark's private
+network namespace (rt.in_netns); prints one JSON object: round-trip figures (us) and how many round
 trips took longer than the half period the service's cycle gives its TPDO1s (``tpdo_timeout``),
 beyond which a cycle can overrun whatever the code does. Both processes run SCHED_FIFO (the
 answerer one below) and hold the PM QoS CPU latency at 0 as cyclictest and the service do.
@@ -87,10 +87,15 @@ def ping(channel: str, priority: int, cycles: int, period_s: float = 1e-3) -> di
             "slow_us": SLOW_US}
 
 
-def main(cycles: int, priority: int, channel: str) -> dict[str, object]:
+def main(cycles: int, priority: int, channel: str, cpu: int | None = None
+         ) -> dict[str, object]:
+    """``cpu``: the pinger's CPU (the service's cycle's); the answerer (the drives) stays on
+    the CPUs this process was started on."""
     seconds = cycles * 1e-3 * 1.5 + 5.0
     child = subprocess.Popen([sys.executable, __file__, "--answer", channel,
                               str(max(1, priority - 1)), str(seconds)])
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     try:
         return ping(channel, priority, cycles)
     finally:
@@ -102,4 +107,5 @@ if __name__ == "__main__":
     if sys.argv[1] == "--answer":
         answer(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]))
     else:
-        print(json.dumps(main(int(sys.argv[1]), int(sys.argv[2]), sys.argv[3])))
+        print(json.dumps(main(int(sys.argv[1]), int(sys.argv[2]), sys.argv[3],
+                              int(sys.argv[4]) if len(sys.argv) > 4 else None)))

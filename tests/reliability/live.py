@@ -57,6 +57,7 @@ listen = ["{endpoint}"]
 directory = "{logs}"
 [realtime]
 priority = 80
+cpu = "last"  # as installed (deploy/gimbal-rt.toml): the cycle's CPU, its alone
 # Relaxations of this shared, loaded 2-core VM (as tests/test_service_e2e.py): the loop and
 # the emulator stall for milliseconds now and then, which with the shipped limits (3 TPDO1 in
 # a row, 3 overruns, the drives' 1.5-period SYNC watchdog) would stop the gimbal at random.
@@ -69,6 +70,14 @@ sync_watchdog = false
 
 
 # ------------------------------------------------------------------------------ processes
+#: The CPUs as installed (``realtime.cpu = "last"``): the service's cycle alone on the last;
+#: the stand-ins of other machines (drives, bus filter, flooders, fuzzers) and this driver on
+#: the others (session() moves this process there, its children are born there); the service
+#: is started on all of them and keeps the last for its cycle itself.
+CPUS = sorted(os.sched_getaffinity(0))
+ALL_CPUS = ["taskset", "-c", ",".join(map(str, CPUS))]
+
+
 def _rt(priority: int) -> list[str]:
     """chrt prefix for the stand-ins of hardware (drives, bus) when SCHED_FIFO is allowed."""
     if os.geteuid() == 0 and shutil.which("chrt"):
@@ -213,7 +222,8 @@ class Rig:
         return self.filter.ask({"stats": True}).get("stats", {})
 
     def _service(self) -> Proc:
-        return Proc("svc", [PY, "-m", "gimbal_rt.cli", "run", "--config", str(self.cfg)],
+        return Proc("svc", [*ALL_CPUS, PY, "-m", "gimbal_rt.cli", "run", "--config",
+                            str(self.cfg)],
                     self.log)
 
     def start_service(self) -> bool:
@@ -813,8 +823,10 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
+    if len(CPUS) > 1:
+        os.sched_setaffinity(0, CPUS[:-1])  # before any thread of this process
     rig = Rig(work)
-    res: dict[str, Any] = {"rows": {}, "setup": {}}
+    res: dict[str, Any] = {"rows": {}, "setup": {}, "cpus": CPUS}
     t_start = time.monotonic()
     try:
         res["setup"] = {"emulator": rig.start_emulator(), "filter": rig.start_filter(),
