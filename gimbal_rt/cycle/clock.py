@@ -380,10 +380,10 @@ def reserve_cpu(cpu: int | str | None) -> CpuReservation:
     libraries' workers, and the calling one), so every thread and process started from then on
     (zenoh's, the publisher, the log writer) is born there; the cycle's thread moves itself to
     ``cpu`` (:class:`RealtimeClock` ``cpu``). Why: a thread woken on the cycle's CPU costs it a
-    rescheduling interrupt, which delays its spin like any interrupt (a VM exit here) even when
-    the woken thread does not run there; measured under a goal flood (10,000 puts/s):
-    1,000-1,500 rescheduling interrupts/s on the cycle's CPU with only the cycle pinned, 11-17/s
-    with the rest kept off it (/proc/interrupts RES). With one CPU only, nothing moves (the
+    rescheduling interrupt, which delays its spin like any interrupt (a VM exit here), and runs
+    there whenever the cycle sleeps; measured under a goal flood (10,000 puts/s): 877-1,453
+    rescheduling interrupts/s on the cycle's CPU with nothing pinned, 11-17/s with the cycle on
+    it and the rest kept off it (/proc/interrupts RES). With one CPU only, nothing moves (the
     rest shares it: ``others`` empty).
 
     ValueError: ``cpu`` is not one the process may use (the message names them). OSError from
@@ -468,10 +468,10 @@ class HelperGate:
     SCHED_FIFO). Why: a helper that holds the GIL and is preempted by ordinary load on its CPU
     (a goal flood's zenoh receive threads, any other process) keeps the GIL, and the cycle
     waits, after its wake-up, until that helper runs again: measured under a flood of 10,000
-    goal puts/s, 23-36 late cycles in 15,000 whose wake-up waited for the GIL (a second
-    voluntary context switch inside ``wait``) with the helpers under normal scheduling, 2-8 at
-    priority 1. Their work is bounded by what the cycle produces (its events, its state rate),
-    so they cannot starve that CPU's ordinary threads.
+    goal puts/s, 23-36 late cycles in 15,000-30,000 whose wake-up waited for the GIL (a second
+    voluntary context switch inside ``wait``) with the helpers under normal scheduling, 0-8 in
+    15,000 at priority 1. Their work is bounded by what the cycle produces (its events, its
+    state rate), so they cannot starve that CPU's ordinary threads.
     """
 
     def __init__(self, clock: RealtimeClock, next_cycle: Callable[[], int],
