@@ -59,7 +59,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 __all__ = ["Clock", "HelperGate", "LockstepClock", "RealtimeClock", "TimingStats",
-           "CpuReservation", "HIST_BINS_US", "quiet_phase", "reserve_cpu", "spin_gaps"]
+           "CpuReservation", "HIST_BINS_US", "cpu_list", "quiet_phase", "reserve_cpu",
+           "spin_gaps"]
 
 #: Histogram bins: 1 us wide from 0 to HIST_BINS_US us; longer values go to an overflow bin
 #: (their maximum is kept exactly).
@@ -394,11 +395,16 @@ def reserve_cpu(cpu: int | str | None) -> CpuReservation:
     chosen = max(allowed) if cpu == "last" else cpu
     if not isinstance(chosen, int) or chosen not in allowed:
         raise ValueError(f"realtime.cpu {cpu!r}: not one of the CPUs this process may use "
-                         f"({', '.join(map(str, sorted(allowed)))})")
+                         f"({cpu_list(allowed)})")
     others = allowed - {chosen}
     if others:
         _all_threads_to(others)
     return CpuReservation(chosen, others, allowed)
+
+
+def cpu_list(cpus: frozenset[int]) -> str:
+    """CPU numbers for a message: "0, 1"."""
+    return ", ".join(map(str, sorted(cpus)))
 
 
 def spin_gaps(seconds: float, gap_ns: int = ALIGN_GAP_NS) -> list[int]:
@@ -497,8 +503,8 @@ class HelperGate:
         c = self._clock
         if not c.started:
             return
-        if self.priority is not None and threading.get_native_id() not in self.raised:
-            self._raise()
+        if self.priority is not None and (tid := threading.get_native_id()) not in self.raised:
+            self._raise(tid, self.priority)
         room = c.deadline_ns(self._next()) - c.spin_ns - time.monotonic_ns()
         if room >= self.need_ns * min(max(units, 1), self.max_units):
             return
@@ -507,10 +513,10 @@ class HelperGate:
             self.waits += 1
             time.sleep(pause * 1e-9)
 
-    def _raise(self) -> None:
-        self.raised.add(threading.get_native_id())
+    def _raise(self, tid: int, priority: int) -> None:
+        self.raised.add(tid)
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority or 1))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         except OSError:
             pass  # not permitted: the cycle's own priority was refused too, and warned about
 

@@ -363,15 +363,15 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
     t = c.table(data, "realtime", ("priority", "cpu", "lock_memory", "cpu_dma_latency_us",
                                    "align"))
     prio = c.int_(t, "priority", "realtime", 80, 0, 99)
-    cpu: int | Literal["last"] = "last"
+    cpu: int | Literal["last"] | None = "last"
     if t.get("cpu") != "last":
         if isinstance(t.get("cpu"), str):
             raise c.err("realtime.cpu", f'expected a CPU number, -1 or "last", got '
                                         f'{t["cpu"]!r}')
-        cpu = c.int_(t, "cpu", "realtime", -1, -1, 1023)
+        n = c.int_(t, "cpu", "realtime", -1, -1, 1023)
+        cpu = None if n < 0 else n
     dma = c.int_(t, "cpu_dma_latency_us", "realtime", 0, -1, 2_000_000_000)
-    realtime = RealtimeSection(priority=prio or None,
-                               cpu=None if cpu != "last" and cpu < 0 else cpu,
+    realtime = RealtimeSection(priority=prio or None, cpu=cpu,
                                lock_memory=c.flag(t, "lock_memory", "realtime", True),
                                cpu_dma_latency_us=None if dma < 0 else dma,
                                align=c.flag(t, "align", "realtime", True))

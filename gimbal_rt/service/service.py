@@ -32,7 +32,7 @@ from typing import Any
 
 from gimbal_rt.control.controller import ControllerConfig
 from gimbal_rt.control.ipd import IpdConfig
-from gimbal_rt.cycle.clock import HelperGate, RealtimeClock, reserve_cpu
+from gimbal_rt.cycle.clock import HelperGate, RealtimeClock, cpu_list, reserve_cpu
 from gimbal_rt.cycle.cycle import Cycle
 from gimbal_rt.cycle.inbox import GoalInbox
 from gimbal_rt.cycle.spec import CycleSpec
@@ -199,7 +199,7 @@ class Service:
         self._closing("cpu affinity", cpus.release)
         if cpus.others:
             self._out(f"realtime: the cycle on CPU {cpu} alone; the service's other threads "
-                      f"and processes on CPU {_cpu_list(cpus.others)}")
+                      f"and processes on CPU {cpu_list(cpus.others)}")
         elif cpu is not None:
             self._warn(f"realtime.cpu: CPU {cpu} is the only one; the service's other threads "
                        "share it with the cycle")
@@ -384,10 +384,6 @@ def _test_hang(warn: Callable[[str], None]) -> threading.Event | None:
 
 class _Stopped(Exception):
     """SIGTERM / SIGINT arrived during start-up."""
-
-
-def _cpu_list(cpus: frozenset[int]) -> str:
-    return ", ".join(map(str, sorted(cpus)))
 
 
 def _check_folder(path: Path) -> None:
