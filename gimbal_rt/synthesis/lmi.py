@@ -114,6 +114,15 @@ class LmiResult:
     worst: dict[tuple[str, str], float]  # (vertex, constraint) -> max eigenvalue (nominal region)
 
 
+#: Clarabel's duality-gap tolerances for the one retry of a solve it gave up on (its own
+#: default is 1e-8). Why: Clarabel 0.11 (with cvxpy 1.9) ends a badly scaled problem whose gap
+#: stalls, e.g. at 8e-7 relative with an objective of 3.7e6 (three crowded poles on link 2),
+#: with InsufficientProgress, which cvxpy raises as a SolverError, where earlier releases
+#: returned the point as inaccurate; every solution is re-checked numerically (:func:`recheck`)
+#: whatever the solver said, so a looser gap cannot let a wrong gain through.
+RETRY_GAP_TOL = 1e-6
+
+
 def _solve(prob: cp.Problem) -> str:
     with warnings.catch_warnings():
         # "Solution may be inaccurate": every solution is re-checked numerically instead.
@@ -121,7 +130,11 @@ def _solve(prob: cp.Problem) -> str:
         try:
             prob.solve(solver=cp.CLARABEL)
         except cp.error.SolverError:
-            return "solver_error"
+            try:
+                prob.solve(solver=cp.CLARABEL, tol_gap_abs=RETRY_GAP_TOL,
+                           tol_gap_rel=RETRY_GAP_TOL)
+            except cp.error.SolverError:
+                return "solver_error"
     return str(prob.status)
 
 
