@@ -35,7 +35,7 @@ from gimbal_rt.cycle import (
     field_slice,
     state_from_code,
 )
-from gimbal_rt.cycle.clock import HIST_BINS_US
+from gimbal_rt.cycle.clock import HIST_BINS_US, PhaseGuard
 from gimbal_rt.model import default_params
 from gimbal_rt.planner import FeedForward, Planner, PlannerConfig
 from gimbal_rt.sim.hardware import ModelHardware
@@ -622,6 +622,80 @@ def test_quiet_phase_puts_the_deadlines_where_no_interrupt_straddles_them() -> N
     assert phase == 820_000
     assert not any(0 <= (phase - g) % period <= 120_000 for g in gaps)
     assert quiet_phase([], period) is None  # nothing seen: the deadlines stay where they fall
+
+
+def _sweep(guard: PhaseGuard | None, x_ns: int, drift_ns: int, cycles: int,
+           ticks: tuple[tuple[int, int], ...] = (), gap_ns: int = 7_500,
+           spin_ns: int = 200_000) -> tuple[int, int]:
+    """An interrupt every period, beginning ``x_ns`` before the deadline and ``drift_ns``
+    later each cycle (negative: nearer the deadline), and ``ticks`` (x_ns, every n cycles) at a
+    fixed phase: the cycles it straddles (late) and the hops the guard made."""
+    late = hops = 0
+    shift = 0
+    for k in range(cycles):
+        seen = sorted(g for g in [x_ns] + [x + shift for x, n in ticks if k % n == 0]
+                      if 0 <= g < spin_ns)
+        late += any(g < gap_ns for g in seen)
+        hop = 0
+        if guard is not None:  # what the spin sees: its last two gaps
+            hop = guard.hop(k, *(seen + [None, None])[:2])
+        if hop:
+            hops += 1
+            x_ns += hop  # later deadlines: the interrupt falls further before them
+            shift += hop
+        x_ns -= drift_ns
+    return late, hops
+
+
+def test_phase_guard_keeps_a_drifting_interrupt_off_the_deadlines() -> None:
+    """The hypervisor's 1 kHz tick measured on this VM: ~7.5 us every period, drifting 25-30
+    us/s against the guest's clock (gimbal_rt.cycle.clock "Phase guard"). By hand, without a
+    guard, it straddles 7,500 / 30 = 250 deadlines in a row at each crossing. With the guard:
+    none as it drifts in (seen coming in the spin), at most the two that show it recurring as
+    it drifts out (it comes from after the deadline, unseen), one hop a crossing; with the
+    kernel's tick every 4th cycle 55 us before the deadline as well, still none and one hop
+    (a plain hop of 7.5 + 20 us would have put that tick under the guard's 25 us); a single
+    gap is no reason to hop, and a tick that sits on the deadline is hopped away from."""
+    assert _sweep(None, 150_000, 30, 10_000) == (250, 0)
+    assert _sweep(None, -50_000, -30, 10_000) == (250, 0)
+    assert _sweep(PhaseGuard(), 150_000, 30, 10_000) == (0, 1)
+    late, hops = _sweep(PhaseGuard(), -50_000, -30, 10_000)
+    assert late <= 2 and hops == 1
+    assert _sweep(PhaseGuard(), 150_000, 30, 10_000, ticks=((55_000, 4),)) == (0, 1)
+    lone = PhaseGuard()
+    assert all(lone.hop(k, 10_000 if k % 50 == 0 else None) == 0 for k in range(1000))
+    late, hops = _sweep(PhaseGuard(), 400_000, 0, 1000, ticks=((3_000, 4),))
+    assert late <= 2 and hops == 1
+    with pytest.raises(ValueError, match="phase guard"):
+        PhaseGuard(guard_ns=0)
+
+
+def test_realtime_clock_moves_its_deadlines_and_phase_by_the_guards_hop() -> None:
+    """A hop of 30 us after cycle 3: cycle 4 and every later one due 30 us later, the phase
+    with them (a re-anchoring keeps it), counted once; the cycle's timing counts it."""
+    class Hop30:
+        def hop(self, k: int, near_ns: int | None, before_ns: int | None = None) -> int:
+            return 30_000 if k == 3 else 0
+
+    clock = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None)
+    clock.start()
+    try:
+        clock.guard = Hop30()  # type: ignore[assignment]
+        for k in range(3):
+            clock.wait(k)
+        before, ph = clock.deadline_ns(4), clock.phase_ns
+        clock.wait(3)
+        assert clock.hopped == 30_000 and clock.hops == 1
+        assert clock.deadline_ns(4) - before == 30_000
+        if ph is not None:
+            assert clock.phase_ns == (ph + 30_000) % clock.period_ns
+            clock.reanchor(9)
+            assert clock.deadline_ns(9) % clock.period_ns == clock.phase_ns
+        clock.wait(9)
+        assert clock.hopped == 0 and clock.hops == 1
+    finally:
+        clock.stop()
+    assert RealtimeClock(1e-3, guard=False).guard is None
 
 
 def test_realtime_clock_keeps_its_deadlines_at_the_phase_it_chose() -> None:

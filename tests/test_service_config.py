@@ -66,6 +66,7 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
         [realtime]
         priority = 0
         cpu = 1
+        guard = false
         [fieldbus]
         period = 0.002
     """.replace("\n        ", "\n"))
@@ -80,7 +81,7 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     assert cfg.planner_table == {"blend_s": 0.5}
     assert cfg.realtime.priority is None and cfg.realtime.cpu == 1
     assert cfg.realtime.cpu_dma_latency_us == 0  # as cyclictest holds it
-    assert cfg.realtime.align is True
+    assert cfg.realtime.align is True and cfg.realtime.guard is False
     assert cfg.state_every == 50  # 10 Hz at 500 Hz
 
 
@@ -116,6 +117,7 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     ("[realtime]\npriority = 120", "realtime.priority: expected 0..99"),
     ("[realtime]\ncpu_dma_latency_us = -2", "realtime.cpu_dma_latency_us: expected -1.."),
     ("[realtime]\nalign = 'yes'", "realtime.align: expected true or false"),
+    ("[realtime]\nguard = 1", "realtime.guard: expected true or false"),
     ("[realtime]\ncpu = 'first'", 'realtime.cpu: expected a CPU number, -1 or "last"'),
     ("[realtime]\ncpu = -2", "realtime.cpu: expected -1..1023"),
     ("[realtime]\ncpu_dma_latency_us = 'low'", "realtime.cpu_dma_latency_us: expected an int"),

@@ -34,6 +34,25 @@ histograms where the gaps start modulo the period, and puts the deadlines at the
 the first cycle comes up to one period later). A machine without periodic interrupts there
 (nothing seen): the deadlines stay where they fall.
 
+Phase guard: an interrupt that recurs every period at a phase that drifts against
+CLOCK_MONOTONIC cannot be aligned away at start. On this VM the hypervisor's own 1 kHz tick
+takes the guest's CPU for ~7.5 us every millisecond, and its phase drifts 25-30 us/s against
+the guest's clock (a spin on the cycle's CPU, FIFO 80, 12 s: 920 gaps per 0.9 s in one 100 us
+bin of the period, moving one bin every 3-4 s; CLOCK_MONOTONIC against CLOCK_MONOTONIC_RAW 0.03
+ppm, so not NTP): once every ~35 s it crosses the deadlines, and for the quarter to half second
+it straddles them every cycle is late by up to its length (a window of 5,000 cycles with 569
+late, p99 8 us, against ~0 in the windows beside it). The spin sees it coming: each wait notes
+where the last two gaps in its spin began (:class:`PhaseGuard`), and when a gap that recurs starts
+closer than ``GUARD_NS`` before the deadline the clock moves its deadlines by one hop of at
+most ``GUARD_ZONE_NS``: earlier, if the gap was seen drifting in from further back every
+cycle (it then falls just after the deadline and drifts on away from it), else later (it then
+falls well before the deadline, in the spin). A hop makes one SYNC interval that much shorter
+or longer, less than a CAN frame's time at 1 Mbit/s (~110-135 us), the jitter any SYNC
+already has on a busy bus; ``hops`` counts them (the cycle's timing ``phase_hops``). A
+RealtimeClock, FIFO 80 on its own CPU, 0.3 ms of sleep a cycle, runs of 60 s: without the
+guard 490 and 976 wake-ups later than 2 us (p99 0.3 and 6.5 us, by how long the crossing
+lasted); with it 44 and 55 (p99 0.2 us), in 8 and 4 hops.
+
 Re-anchoring: :meth:`RealtimeClock.reanchor` makes a given cycle due one period from now (the
 cycle calls it when it starts running and after a blocking ``hardware.enable()``); a wake-up
 more than ``stall_periods`` periods late (default one) is a stall: the clock re-anchors itself
@@ -58,7 +77,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-__all__ = ["Clock", "HelperGate", "LockstepClock", "RealtimeClock", "TimingStats",
+__all__ = ["Clock", "HelperGate", "LockstepClock", "PhaseGuard", "RealtimeClock", "TimingStats",
            "CpuReservation", "HIST_BINS_US", "cpu_list", "quiet_phase", "reserve_cpu",
            "spin_gaps"]
 
@@ -77,6 +96,19 @@ ALIGN_GAP_NS = 5_000
 ALIGN_BIN_NS = 10_000
 ALIGN_BEFORE_S = 120e-6
 
+#: The phase guard (module docstring): a gap in the spin longer than ``GUARD_GAP_NS`` is an
+#: interrupt; one starting less than ``GUARD_NS`` before the deadline is moved
+#: ``GUARD_MARGIN_NS`` past that line (after the deadline, or before the guard's line); gaps
+#: up to ``GUARD_ZONE_NS`` before it are watched as they drift in; a gap recurs if seen again
+#: within ``GUARD_RECUR`` cycles (the kernel's 250 Hz tick is every 4th cycle at 1 kHz); one
+#: that drifted in has moved less than ``GUARD_STEP_NS`` since it was last seen.
+GUARD_GAP_NS = 2_000
+GUARD_NS = 25_000
+GUARD_MARGIN_NS = 20_000
+GUARD_ZONE_NS = 100_000
+GUARD_RECUR = 4
+GUARD_STEP_NS = 2_000
+
 #: The PM QoS CPU wake-up latency request (Documentation/power/pm_qos_interface.rst).
 PM_QOS_PATH = "/dev/cpu_dma_latency"
 
@@ -92,6 +124,8 @@ class Clock(Protocol):
     has_deadlines: bool
     #: Cycles skipped by the stall the last ``wait`` found (0: none; see the module docstring).
     stalled: int
+    #: The phase hop the last ``wait`` made (ns, + later, - earlier; 0: none; module docstring).
+    hopped: int
 
     def start(self) -> None: ...
     def stop(self) -> None: ...
@@ -110,6 +144,7 @@ class LockstepClock:
 
     has_deadlines = False
     stalled = 0
+    hopped = 0
 
     def __init__(self, timed: bool = False) -> None:
         self.timed = timed
@@ -156,7 +191,9 @@ class RealtimeClock:
     the module docstring); ``switch_interval``: s, the GIL switch interval while running
     (None: leave it); ``align``: put the deadlines where the periodic interrupts are not (the
     module docstring; ``phase_ns`` is then the chosen phase modulo the period, None: none
-    seen). Cycle 0 is due one to two periods after :meth:`start`.
+    seen); ``guard``: hop the deadlines away from a recurring interrupt that drifts towards
+    them (:class:`PhaseGuard`; ``hops`` counts the hops, ``hopped`` is the last wait's). Cycle
+    0 is due one to two periods after :meth:`start`.
     """
 
     timed = True
@@ -166,7 +203,8 @@ class RealtimeClock:
                  lock_memory: bool = True, spin_s: float = 200e-6,
                  warn: Callable[[str], None] | None = None, stall_periods: int = 1,
                  switch_interval: float | None = SWITCH_INTERVAL,
-                 cpu_dma_latency_us: int | None = None, align: bool = True) -> None:
+                 cpu_dma_latency_us: int | None = None, align: bool = True,
+                 guard: bool = True) -> None:
         if not (period > 0.0) or period > 10.0:
             raise ValueError(f"clock period: expected (0, 10] s, got {period!r}")
         if priority is not None and not 1 <= priority <= 99:
@@ -195,6 +233,9 @@ class RealtimeClock:
         self.stalled = 0
         self.align = align
         self.phase_ns: int | None = None
+        self.guard = PhaseGuard() if guard and self.spin_ns >= GUARD_ZONE_NS else None
+        self.hops = 0
+        self.hopped = 0
         self._warn = warn if warn is not None else self._warnings_warn
         self.t0_ns = 0
         self.started = False
@@ -337,9 +378,25 @@ class RealtimeClock:
             else:
                 time.sleep((wake - now) * 1e-9)
         now = mono()
+        gap_at = gap_before = 0
+        prev = now
         while now < target:
             now = mono()
+            if now - prev > GUARD_GAP_NS:
+                gap_before = gap_at
+                gap_at = prev  # the last gap before the deadline: the one that matters
+            prev = now
         late = now - target
+        guard = self.guard
+        if guard is not None:
+            hop = guard.hop(k, target - gap_at if gap_at else None,
+                            target - gap_before if gap_before else None)
+            self.hopped = hop
+            if hop:
+                self.hops += 1
+                self.t0_ns += hop
+                if self.phase_ns is not None:
+                    self.phase_ns = (self.phase_ns + hop) % self.period_ns
         if late > self.stall_ns:
             # A stall: the skipped cycles are counted once (by the cycle, from ``stalled``);
             # cycle k runs now and the deadlines go on from here.
@@ -348,6 +405,99 @@ class RealtimeClock:
         elif self.stalled:
             self.stalled = 0
         return late * 1e-9
+
+
+class PhaseGuard:
+    """Where to move the deadlines so that an interrupt recurring every period does not
+    straddle them (the module docstring, "Phase guard"). Pure: fed once a cycle with how long
+    before its deadline the last two gaps of its spin began, it answers the hop (ns: + later,
+    - earlier; 0: none) for the deadlines from the next cycle on.
+
+    - a gap starting ``zone_ns`` or more before the deadline: ignored;
+    - in [``guard_ns``, ``zone_ns``): watched (one seen there on consecutive cycles recurs
+      every period, drifting in or out) and remembered with the gap before it in the same
+      spin, if that too is in the zone (the last ``RING`` such sightings);
+    - under ``guard_ns``: if a gap was in the watched zone on ``run`` cycles in a row up to
+      ``recur`` cycles ago, less than ``GUARD_STEP_NS`` further back than this one, it has
+      drifted in (another interrupt nearer the deadline, while the drifting one is still in
+      the zone, is not it: measured, such lone gaps made half the hops until this was
+      checked, each putting the drifting one after the deadline to cross it once more): hop
+      earlier by its distance plus ``margin_ns``, so that it falls after the deadline and
+      drifts on away from it; the hop grows past any gap remembered from the last
+      ``2 * recur`` cycles that it would otherwise bring under ``guard_ns`` (the kernel's tick
+      sitting a little further back: without it, that tick took the next hop, and the two
+      hopped the deadlines to and fro);
+      otherwise, if a gap was under ``guard_ns`` ``recur`` cycles ago or less (one that recurs
+      but was not seen drifting in: it came from after the deadline, or sits at a fixed
+      phase), hop later, so that the deadline comes ``guard_ns + margin_ns`` after it; a gap
+      alone is only noted (a single interrupt is no reason to move).
+    After a hop the guard starts afresh. No allocation per call."""
+
+    RING = 16
+
+    def __init__(self, guard_ns: int = GUARD_NS, margin_ns: int = GUARD_MARGIN_NS,
+                 zone_ns: int = GUARD_ZONE_NS, recur: int = GUARD_RECUR, run: int = 3) -> None:
+        if not 0 < guard_ns < zone_ns or margin_ns <= 0 or recur < 1 or run < 1:
+            raise ValueError(f"phase guard: expected 0 < guard_ns < zone_ns, margin_ns > 0, "
+                             f"recur >= 1, run >= 1; got guard_ns {guard_ns}, zone_ns "
+                             f"{zone_ns}, margin_ns {margin_ns}, recur {recur}, run {run}")
+        self.guard_ns, self.margin_ns, self.zone_ns = guard_ns, margin_ns, zone_ns
+        self.recur, self.run = recur, run
+        self._ks = [0] * self.RING
+        self._xs = [0] * self.RING
+        self._reset()
+
+    def _reset(self) -> None:
+        never = -(1 << 62)
+        self._zone_k = self._close_k = never
+        self._zone_run = 0
+        self._zone_x = 0
+        ks = self._ks
+        for i in range(self.RING):
+            ks[i] = never
+        self._i = 0
+
+    def _note(self, k: int, x_ns: int) -> None:
+        i = self._i
+        self._ks[i] = k
+        self._xs[i] = x_ns
+        self._i = (i + 1) % self.RING
+
+    def hop(self, k: int, near_ns: int | None, before_ns: int | None = None) -> int:
+        """Cycle ``k``'s spin saw its last gap begin ``near_ns`` before the deadline and the
+        one before that ``before_ns`` (None: no such gap); the hop for the deadlines from cycle
+        ``k + 1`` on."""
+        if near_ns is None or near_ns >= self.zone_ns or near_ns < 0:
+            return 0
+        guard, margin = self.guard_ns, self.margin_ns
+        if before_ns is not None and guard <= before_ns < self.zone_ns:
+            self._note(k, before_ns)  # e.g. the kernel's tick behind a nearer interrupt
+        if near_ns >= guard:
+            self._zone_run = self._zone_run + 1 if k == self._zone_k + 1 else 1
+            self._zone_k = k
+            self._zone_x = near_ns
+            self._note(k, near_ns)
+            return 0
+        if self._zone_run >= self.run and k - self._zone_k <= self.recur \
+                and self._zone_x - near_ns <= GUARD_STEP_NS:
+            shift = near_ns + margin
+            ks, xs, since = self._ks, self._xs, k - 2 * self.recur
+            moved = True
+            while moved and shift < self.zone_ns:
+                moved = False
+                for i in range(self.RING):
+                    x = xs[i]
+                    if ks[i] >= since and shift <= x < shift + guard:
+                        shift = x + margin
+                        moved = True
+            shift = -min(shift, self.zone_ns)
+        elif k - self._close_k <= self.recur:
+            shift = guard + margin - near_ns
+        else:
+            self._close_k = k
+            return 0
+        self._reset()
+        return shift
 
 
 @dataclass(frozen=True)
@@ -598,6 +748,8 @@ class TimingStats:
         self.skipped = 0
         self.in_a_row = 0
         self.max_in_a_row = 0
+        #: Phase hops of the clock's guard (:class:`PhaseGuard`).
+        self.phase_hops = 0
 
     def record(self, lateness_ns: int, compute_ns: int, bus_wait_ns: int, missed: bool) -> None:
         self.lateness.add(lateness_ns)
@@ -632,7 +784,8 @@ class TimingStats:
         out: dict[str, Any] = {"cycles": self.cycles, "misses": self.misses,
                                "overruns": self.overruns, "stalls": self.stalls,
                                "skipped": self.skipped,
-                               "max_misses_in_a_row": self.max_in_a_row}
+                               "max_misses_in_a_row": self.max_in_a_row,
+                               "phase_hops": self.phase_hops}
         for name, h, ps in (("lateness", self.lateness, (0.5, 0.99)),
                             ("compute", self.compute, (0.5, 0.99)),
                             ("bus_wait", self.bus_wait, (0.5, 0.99))):

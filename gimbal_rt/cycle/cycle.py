@@ -369,6 +369,8 @@ class Cycle:
             stalled = clock.stalled
             if stalled:
                 self._stalled(k, stalled, late)
+            if clock.hopped:
+                tm.phase_hops += 1
             tm.record(late_ns, comp_ns, bus_ns, missed)
             if missed and self.spec.overrun_limit is not None and self.state.running \
                     and tm.in_a_row >= self.spec.overrun_limit:

@@ -27,7 +27,9 @@ Sections (all optional; the defaults are those of the shipped file):
   (the PM QoS wake-up latency held while running, as cyclictest does: 0 keeps the CPUs out
   of idle states that are slow to leave; -1: leave it),
   ``align`` (deadlines at the phase the kernel's periodic interrupts leave alone, found at
-  start: gimbal_rt.cycle.clock; true);
+  start: gimbal_rt.cycle.clock; true), ``guard`` (the deadlines hop away from an interrupt
+  that recurs every period and drifts towards them, e.g. a hypervisor's tick:
+  gimbal_rt.cycle.clock.PhaseGuard; true);
 - ``[fieldbus]``: ``period`` (s between SYNCs), ``heartbeat_ms``, ``timeout``,
   ``sync_watchdog`` (the drives fault when SYNCs stop: true), ``tpdo_timeout`` (s a cycle
   waits for its TPDO1s; default half a period), ``rpdo_deadline_ms`` (the drives fault when
@@ -111,6 +113,7 @@ class RealtimeSection:
     lock_memory: bool = True
     cpu_dma_latency_us: int | None = 0  # PM QoS held while running; None: leave it
     align: bool = True  # deadlines away from the periodic interrupts (gimbal_rt.cycle.clock)
+    guard: bool = True  # deadlines hop away from a drifting periodic interrupt (PhaseGuard)
 
 
 @dataclass(frozen=True)
@@ -361,7 +364,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
                      rotate_s=c.num(t, "rotate_s", "log", ld.rotate_s, 1.0, 1e7))
 
     t = c.table(data, "realtime", ("priority", "cpu", "lock_memory", "cpu_dma_latency_us",
-                                   "align"))
+                                   "align", "guard"))
     prio = c.int_(t, "priority", "realtime", 80, 0, 99)
     cpu: int | Literal["last"] | None = "last"
     if t.get("cpu") != "last":
@@ -374,7 +377,8 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
     realtime = RealtimeSection(priority=prio or None, cpu=cpu,
                                lock_memory=c.flag(t, "lock_memory", "realtime", True),
                                cpu_dma_latency_us=None if dma < 0 else dma,
-                               align=c.flag(t, "align", "realtime", True))
+                               align=c.flag(t, "align", "realtime", True),
+                               guard=c.flag(t, "guard", "realtime", True))
 
     return ServiceConfig(id=gid, bus=bus, zenoh=zcfg, state_hz=state_hz,
                          torque_limit=torque_limit, health=health, controller=controller,

@@ -263,7 +263,8 @@ class Service:
         clock = RealtimeClock(cfg.fieldbus.period, priority=cfg.realtime.priority,
                               cpu=cpu, lock_memory=cfg.realtime.lock_memory,
                               cpu_dma_latency_us=cfg.realtime.cpu_dma_latency_us,
-                              align=cfg.realtime.align, warn=self._warn)
+                              align=cfg.realtime.align, guard=cfg.realtime.guard,
+                              warn=self._warn)
         cycle = Cycle(spec, hardware, clock, sinks, inbox)
 
         def context() -> dict[str, Any]:

@@ -135,7 +135,7 @@ def _print(res: dict[str, Any]) -> None:
               f"{t['lateness_p99_us']:>9.0f}{t['lateness_max_us']:>10.0f}{t['misses']:>8}"
               f"   compute p50 {t['compute_p50_us']:.0f} p99 {t['compute_p99_us']:.0f} us, "
               f"bus wait p50 {t.get('bus_wait_p50_us') or 0:.0f} p99 "
-              f"{t.get('bus_wait_p99_us') or 0:.0f} us"
+              f"{t.get('bus_wait_p99_us') or 0:.0f} us, {t.get('phase_hops', 0)} phase hops"
               + (f", process CPU {run['cpu_per_cycle_us']:.0f} us/cycle"
                  if "cpu_per_cycle_us" in run else "")
               + (f", state {run['state_hz']:.1f} Hz, goals {run['goals_accepted']}/"
