@@ -19,7 +19,8 @@ settings interleaved and repeated):
    tests/reliability/flood.py, its own process started once, ``--gate``), the order rotated
    each round; every cycle's lateness read back from the service's MCAP log (``/gimbal/cycle``,
    plain mcap + json) by the window's cycle numbers (``status`` ``k`` at its edges), the first
-   ``SETTLE_S`` of each window left out;
+   ``SETTLE_S`` of each window left out; and, from the same log's ``/can/frames``, each cycle's
+   drives' answer time (SYNC out to the last TPDO1 in), what the drives' stand-in took;
 4. ``gimbal-rt sim SCENARIO --bus external`` in lockstep against ``drive-emulator
    --scenario SCENARIO``: the summary's real-time factor.
 
@@ -372,16 +373,21 @@ def _windows_run(tmp: Path, rounds: int, window_s: float, priority: int) -> dict
         finally:
             flooder.finish()
         rc, took = rig.stop()
-    lateness = _log_lateness(run_dir / "log", windows)
+    lateness, answer = _log_lateness(run_dir / "log", windows)
     return {"tag": "windows", "loaded": False, "status": status, "windows": windows,
-            "lateness_us": lateness, **load.figures(),
+            "lateness_us": lateness, "drives_answer_us": answer, **load.figures(),
             "flood": flooder.lines[-1:] or None, "exit_code": rc, "exit_s": took}
 
 
-def _log_lateness(folder: Path, windows: list[dict[str, Any]]) -> dict[str, list[float]]:
+def _log_lateness(folder: Path, windows: list[dict[str, Any]]
+                  ) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
     """Every logged cycle's ``lateness_us`` inside the windows, pooled per setting; each window
     gets the number of its cycles the log holds (``logged``; a writer that fell behind drops
-    rows, counted in the log's own ``log_dropped`` events)."""
+    rows, counted in the log's own ``log_dropped`` events). Beside it, per setting, the drives'
+    answer time of each cycle: from the SYNC the master sent to the last of the three TPDO1s
+    it received, by the frames' own times in ``/can/frames`` (the socket's receive times; the
+    master's send time), so that what the drives' stand-in took is told apart from what the
+    cycle took (printed only)."""
     from mcap.reader import make_reader
 
     where: dict[int, dict[str, Any]] = {}
@@ -390,15 +396,33 @@ def _log_lateness(folder: Path, windows: list[dict[str, Any]]) -> dict[str, list
         for k in range(int(w["k0"]), int(w["k1"])):
             where[k] = w
     pooled: dict[str, list[float]] = {name: [] for name in SETTINGS}
+    answer: dict[str, list[float]] = {name: [] for name in SETTINGS}
     for path in sorted(folder.glob("*.mcap")):
         with open(path, "rb") as f:
-            for _schema, _channel, msg in make_reader(f).iter_messages(topics=["/gimbal/cycle"]):
+            for _schema, channel, msg in make_reader(f).iter_messages(
+                    topics=["/gimbal/cycle", "/can/frames"]):
                 row = json.loads(msg.data)
                 win = where.get(int(row["cycle"]))
-                if win is not None and row["lateness_us"] is not None:
+                if win is None:
+                    continue
+                if channel.topic == "/can/frames":
+                    a = _answer_us(row["frames"])
+                    if a is not None:
+                        answer[win["name"]].append(a)
+                elif row["lateness_us"] is not None:
                     win["logged"] += 1
                     pooled[win["name"]].append(float(row["lateness_us"]))
-    return pooled
+    return pooled, answer
+
+
+def _answer_us(frames: list[dict[str, Any]]) -> float | None:
+    """SYNC (0x080, sent) to the last TPDO1 (0x181-0x183, received) of one cycle's frames, us
+    (None: not all of them in this cycle)."""
+    sync = [f["wall_t"] for f in frames if f["id"] == 0x80 and not f["rx"]]
+    tpdo = [f["wall_t"] for f in frames if 0x181 <= f["id"] <= 0x183 and f["rx"]]
+    if not sync or len(tpdo) < 3:
+        return None
+    return (max(tpdo) - sync[0]) * 1e6
 
 
 def transport_floor(cycles: int, priority: int) -> dict[str, Any]:

@@ -26,7 +26,9 @@ hardware, not when a shared VM schedules them). CPUs as installed (deploy/gimbal
 ``realtime.cpu = "last"``): the service's cycle alone on the last CPU, cyclictest and the
 transport floor's pinger there too; the emulator, the flooder and the driver, which stand for
 other machines, on the others (rt_service.py ``CPUS``). Printed beside the status figures: the
-service's process CPU per cycle (/proc: the clock's spin and the bus wait included).
+service's process CPU per cycle (/proc: the clock's spin and the bus wait included), the
+clock's phase hops (gimbal_rt.cycle.clock.PhaseGuard), and per window setting the drives'
+answer time (SYNC out to the last TPDO1 in, from the log's frames: what the stand-in took).
 The session (rt_service.py) runs once per module; each budget is its own test.
 """
 
@@ -148,10 +150,13 @@ def _print(res: dict[str, Any]) -> None:
                 if x["name"] == name:
                     per.append(f"{x['k1'] - x['k0']}/{x['logged']}")
             late = 100 * sum(1 for v in values if v > 10.0) / max(1, len(values))
+            ans = sorted(w.get("drives_answer_us", {}).get(name) or [float("nan")])
             print(f"  windows {name:<7} {len(values):>6} cycles logged, lateness p99 "
                   f"{p99_us(values) if values else float('nan'):.0f} us, max "
                   f"{max(values, default=float('nan')):.0f} us, {late:.2f} % later than 10 us "
-                  f"(cycles/logged per window: {' '.join(per)})")
+                  f"(cycles/logged per window: {' '.join(per)}); the drives' answer (SYNC to "
+                  f"the last TPDO1) p50 {ans[len(ans) // 2]:.0f} p99 "
+                  f"{ans[math.ceil(0.99 * len(ans)) - 1]:.0f} us")
         print(f"  flood: {w.get('flood')}")
     print(f"lockstep: {res['lockstep']}")
 
