@@ -518,6 +518,7 @@ def test_cycle_on_a_realtime_clock_in_its_thread_answers_status_and_stops() -> N
     assert not th.is_alive()
     s = c.status()
     assert s["state"] in ("holding", "moving") and s["timing"]["cycles"] == c.k >= 200
+    assert s["timing"]["phase_hops"] == c.clock.hops  # type: ignore[attr-defined]
     assert s["timing"]["lateness_p99_us"] is not None and statuses
     assert "goal_accepted" in ev.kinds()
 
@@ -672,12 +673,14 @@ def test_phase_guard_keeps_a_drifting_interrupt_off_the_deadlines() -> None:
 
 def test_realtime_clock_moves_its_deadlines_and_phase_by_the_guards_hop() -> None:
     """A hop of 30 us after cycle 3: cycle 4 and every later one due 30 us later, the phase
-    with them (a re-anchoring keeps it), counted once; the cycle's timing counts it."""
+    with them (a re-anchoring keeps it), counted once (the cycle's timing counts the clock's
+    hops: test_cycle_on_a_realtime_clock_in_its_thread_answers_status_and_stops). No stall
+    re-anchors the deadlines in between (``stall_periods``: a busy host cannot move them)."""
     class Hop30:
         def hop(self, k: int, near_ns: int | None, before_ns: int | None = None) -> int:
             return 30_000 if k == 3 else 0
 
-    clock = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None)
+    clock = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None, stall_periods=1000)
     clock.start()
     try:
         clock.guard = Hop30()  # type: ignore[assignment]
