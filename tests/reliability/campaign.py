@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -130,16 +131,49 @@ def _netns_argv(argv: list[str]) -> list[str]:
     return ["unshare", flag, "sh", "-c", pre, "sh", *argv]
 
 
+#: s the live session may take (about 7 min on the calm 2-core VM; 2.6 x that when the host
+#: ran slow).
+LIVE_TIMEOUT_S = 1800.0
+
+
+def _stop_group(p: subprocess.Popen[str]) -> None:
+    """SIGTERM to ``p``'s process group; SIGKILL to whatever of it is left once ``p`` is gone
+    (or 10 s on) and its children had 2 s more for their own SIGTERM."""
+    try:
+        os.killpg(p.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        p.wait(10.0)
+    except subprocess.TimeoutExpired:
+        pass
+    time.sleep(2.0)
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait()
+
+
 def run_live(out: Path, names: Sequence[str], queries: int) -> dict[str, Any]:
     argv = [sys.executable, "-m", "tests.reliability.live", str(out), "--queries", str(queries),
             "--only", *names]
     root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": str(root)}
-    r = subprocess.run(_netns_argv(argv), cwd=root, env=env, capture_output=True, text=True,
-                       timeout=900)
+    # Its own process group, so that a session that overruns is stopped with every process it
+    # started (the service, its log writer, the emulator, the filters): a timeout that killed
+    # the session alone left the service running at SCHED_FIFO, measured, for half an hour.
+    with subprocess.Popen(_netns_argv(argv), cwd=root, env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, start_new_session=True) as p:
+        try:
+            _, err = p.communicate(timeout=LIVE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            _stop_group(p)
+            return {"error": f"live session: not done within {LIVE_TIMEOUT_S:.0f} s; it and "
+                             "every process it started were stopped"}
     path = out / "live.json"
     if not path.exists():
-        return {"error": f"live session failed (exit {r.returncode}): {r.stderr[-600:]}"}
+        return {"error": f"live session failed (exit {p.returncode}): {err[-600:]}"}
     res: dict[str, Any] = json.loads(path.read_text())
     return res
 
