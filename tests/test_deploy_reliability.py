@@ -160,3 +160,33 @@ def test_flood_reaches_a_subscriber() -> None:
     assert len(got) == r.sent  # loopback, one subscriber: nothing lost at this rate
     with pytest.raises(ValueError, match="loopback"):
         client_config("tcp/192.0.2.1:7447")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.split()[1] == "Z" for line in f if line.startswith("State:"))
+    except FileNotFoundError:
+        return True
+
+
+def test_campaign_stops_an_overrunning_session_with_everything_it_started() -> None:
+    """The campaign's live session runs in a process group of its own; ``stop_group`` ends
+    every process in it, those that ignore SIGTERM too (SIGKILL after the grace): a session
+    that overran its timeout once left the service running for half an hour."""
+    import subprocess
+
+    from tests.reliability.campaign import stop_group
+
+    script = 'trap "" TERM; sleep 300 & echo $!; sleep 300 & echo $!; wait'
+    with subprocess.Popen(["sh", "-c", script], stdout=subprocess.PIPE, text=True,
+                          start_new_session=True) as p:
+        assert p.stdout is not None
+        kids = [int(p.stdout.readline()), int(p.stdout.readline())]
+        assert not any(_gone(k) for k in kids)
+        stop_group(p, grace=0.5)
+    assert p.returncode == -9  # the shell ignored SIGTERM too
+    deadline = time.monotonic() + 5.0
+    while not all(_gone(k) for k in kids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(_gone(k) for k in kids), kids

@@ -136,18 +136,18 @@ def _netns_argv(argv: list[str]) -> list[str]:
 LIVE_TIMEOUT_S = 1800.0
 
 
-def _stop_group(p: subprocess.Popen[str]) -> None:
+def stop_group(p: subprocess.Popen[str], grace: float = 10.0) -> None:
     """SIGTERM to ``p``'s process group; SIGKILL to whatever of it is left once ``p`` is gone
-    (or 10 s on) and its children had 2 s more for their own SIGTERM."""
+    (or ``grace`` s on) and its children had ``grace / 5`` s more for their own SIGTERM."""
     try:
         os.killpg(p.pid, signal.SIGTERM)
     except ProcessLookupError:
         return
     try:
-        p.wait(10.0)
+        p.wait(grace)
     except subprocess.TimeoutExpired:
         pass
-    time.sleep(2.0)
+    time.sleep(grace / 5)
     try:
         os.killpg(p.pid, signal.SIGKILL)
     except ProcessLookupError:
@@ -168,7 +168,7 @@ def run_live(out: Path, names: Sequence[str], queries: int) -> dict[str, Any]:
         try:
             _, err = p.communicate(timeout=LIVE_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            _stop_group(p)
+            stop_group(p)
             return {"error": f"live session: not done within {LIVE_TIMEOUT_S:.0f} s; it and "
                              "every process it started were stopped"}
     path = out / "live.json"
