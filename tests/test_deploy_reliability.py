@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import socket
 import struct
+import sys
 import threading
 import time
 import uuid
@@ -29,7 +30,7 @@ from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from gimbal_rt.planner import PlannerConfig
 from tests.reliability.busfilter import BusFilter, FilterConfig
 from tests.reliability.flood import client_config, flood
-from tests.reliability.goal_fuzz import check_validate_goal, goal_objects
+from tests.reliability.goal_fuzz import check_validate_goal, draw, goal_objects, payloads
 from tests.reliability.sdo_faults import (
     SdoAbort,
     inject_drive_fault,
@@ -37,6 +38,8 @@ from tests.reliability.sdo_faults import (
     set_sensor_fault,
     true_position,
 )
+
+from helpers.netns import LO_MULTICAST, needs_msgpack, needs_unshare, run_in_netns
 
 
 def _bus(channel: str) -> can.BusABC:
@@ -92,6 +95,54 @@ def test_filter_forwards_both_ways_on_virtual_buses() -> None:
             bus.shutdown()
 
 
+_UDP_FILTER = """
+import json, can
+from tests.reliability.busfilter import FilterConfig, UdpBridge
+def bus(group, port):  # a port a group: a socket on a port hears every group joined on it
+    return can.Bus(interface="udp_multicast", channel=group, port=port, fd=False)
+A, B = ("239.74.163.21", 43117), ("239.74.163.22", 43118)
+drive, master = bus(*A), bus(*B)
+with UdpBridge(A, B, FilterConfig(drop=0.5, corrupt=0.5, seed=1)) as f:
+    sent = [bytes([i, 0, 0, 0, 0, 0, 0, i]) for i in range(200)]
+    for i, data in enumerate(sent):
+        drive.send(can.Message(arbitration_id=0x181 + i % 3, data=data, is_extended_id=False))
+    drive.send(can.Message(arbitration_id=0x281, data=bytes(4), is_extended_id=False))
+    master.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    down, up = [], []
+    while (m := drive.recv(timeout=1.0)) is not None:
+        down.append(m.arbitration_id)
+    def changed(data):  # bytes changed against the frame sent (its index in bytes 0 and 7)
+        return min(sum(a != b for a, b in zip(data, sent[i])) for i in (data[0], data[7])
+                   if i < len(sent))
+    while (m := master.recv(timeout=1.0)) is not None:
+        if m.arbitration_id != 0x080:
+            up.append([m.arbitration_id, -1 if m.arbitration_id == 0x281 else changed(m.data)])
+f.shutdown()
+print(json.dumps({"down": down, "up": up, "stats": f.stats.as_dict()}))
+for b in (drive, master):
+    b.shutdown()
+"""
+
+
+@needs_unshare
+@needs_msgpack
+def test_udp_bridge_forwards_each_frame_once_and_damages_only_tpdo1() -> None:
+    """The campaign's set-up: two udp_multicast groups (inside a private namespace), the
+    bridge's own datagrams coming back to it on each. Every frame crosses once (an echo
+    forwarded again would come back as a second SYNC, or as more TPDO1s than the drive sent);
+    TPDO1s are dropped or damaged in one byte as configured, the TPDO2 passes untouched."""
+    r = run_in_netns(f"{LO_MULTICAST}; {sys.executable} -c '{_UDP_FILTER}'", timeout=60)
+    assert r.returncode == 0, r.stderr
+    got, st = json.loads(r.stdout), json.loads(r.stdout)["stats"]
+    # the drive's own frames come back to the drive; the SYNC arrives once, through the bridge
+    assert got["down"].count(0x080) == 1 and st["forwarded_down"] == 1
+    assert st["matched"] == 200 and len(got["up"]) == 201 - st["dropped"] == st["forwarded_up"]
+    assert 50 <= st["dropped"] <= 150  # binomial(200, 0.5): mean 100, sd 7.1; 7 sd either side
+    damaged = [d for i, d in got["up"] if i != 0x281 and d != 0]
+    assert len(damaged) == st["corrupted"] > 0 and set(damaged) == {1}
+    assert [i for i, _ in got["up"]].count(0x281) == 1  # not a TPDO1: untouched, once
+
+
 @pytest.fixture
 def emulator() -> Iterator[tuple[can.BusABC, can.BusABC]]:
     """(SDO client bus, listener bus) beside the emulated drives on one virtual channel."""
@@ -138,6 +189,26 @@ def test_sdo_injection_reaches_the_drive(emulator: tuple[can.BusABC, can.BusABC]
 @given(goal_objects())
 def test_goal_fuzz_property(obj: object) -> None:
     check_validate_goal(obj, PlannerConfig())
+
+
+def test_fuzz_cases_drawn_ahead_are_the_same_every_run_and_of_every_kind() -> None:
+    """The live session's cases, drawn before its rig starts: as many as asked, repeatable (a
+    finding can be replayed), and of each kind payloads() makes: JSON objects, other JSON, and
+    bytes that are not UTF-8."""
+    cases = draw(payloads(), 300)
+    assert len(cases) == 300 and all(isinstance(c, bytes) for c in cases)
+    assert cases == draw(payloads(), 300)
+
+    def kind(c: bytes) -> str:
+        try:
+            obj = json.loads(c)
+        except UnicodeDecodeError:
+            return "not utf-8"
+        except ValueError:
+            return "not json"
+        return "object" if isinstance(obj, dict) else "other json"
+
+    assert {kind(c) for c in cases} == {"object", "other json", "not json", "not utf-8"}
 
 
 def test_flood_reaches_a_subscriber() -> None:

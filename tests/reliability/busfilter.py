@@ -1,21 +1,22 @@
 """A bus filter between the drives (emulator) and the master: drops, bursts and corrupts frames.
 
-Owns :class:`BusFilter`, a thread that forwards every frame between two python-can buses
-(``drives`` side and ``master`` side) and, on the way from the drives to the master, loses or
-damages a chosen share of one kind of frame (TPDO1 by default, 0x180 + node). It is the only
-place the campaign touches frames: neither end knows it is there, so the master sees what a
-noisy real bus would give it. Works on any python-can interface: two ``virtual`` channels in
-one process, or two ``udp_multicast`` groups inside a private network namespace. Must not import
-gimbal_rt or drive_emulator.
+Owns :class:`BusFilter`, two threads that forward every frame between two python-can buses
+(``drives`` side and ``master`` side), and :class:`UdpBridge`, the same between two
+udp_multicast groups datagram by datagram. On the way from the drives to the master either
+loses or damages a chosen share of one kind of frame (TPDO1 by default, 0x180 + node). It is
+the only place the campaign touches frames: neither end knows it is there, so the master sees
+what a noisy real bus would give it. BusFilter works on any python-can interface (two
+``virtual`` channels in one process, in the tests); UdpBridge on two ``udp_multicast`` groups
+inside a private network namespace. Must not import gimbal_rt or drive_emulator.
 
 Run as a process (``python -m tests.reliability.busfilter --drives GROUP:PORT --master
-GROUP:PORT``, inside the private namespace) it bridges two udp_multicast buses and takes its
-faults as JSON lines on stdin: ``{"set": {"drop": 0.05, "match": "tpdo1"}}`` replaces the
-configuration (``match``: ``tpdo1`` | ``heartbeat`` | ``drives``, every frame of the drives),
-every line is answered with the counters of the settings until then (one JSON line; a
-``set`` starts new counters); end of input stops it. A
-udp_multicast socket receives its own datagrams, so the filter forgets the echo of every frame
-it forwarded (``suppress_echo``): without it each frame would bounce between the two groups.
+GROUP:PORT``, inside the private namespace) it bridges two udp_multicast groups (UdpBridge) and
+takes its faults as JSON lines on stdin: ``{"set": {"drop": 0.05, "match": "tpdo1"}}``
+replaces the configuration (``match``: ``tpdo1`` | ``heartbeat`` | ``drives``, every frame of
+the drives), every line is answered with the counters of the settings until then (one JSON
+line; a ``set`` starts new counters); end of input stops it. A udp_multicast socket receives
+its own datagrams, so the filter forgets the echo of every frame it forwarded (BusFilter
+``suppress_echo``; UdpBridge always): without it each frame would bounce between the groups.
 
 Faults (all seeded, decided per matching frame):
 - ``drop``: probability that a frame is lost;
@@ -34,12 +35,18 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Generic, Self, TypeVar
 
 import can
+import msgpack
+from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus
+from can.interfaces.udp_multicast.utils import pack_message
 
-__all__ = ["FilterConfig", "FilterStats", "BusFilter", "is_tpdo1", "is_heartbeat", "MATCHERS",
-           "config_from_json", "main"]
+__all__ = ["FilterConfig", "FilterStats", "BusFilter", "UdpBridge", "is_tpdo1", "is_heartbeat",
+           "MATCHERS", "config_from_json", "main"]
+
+
+E = TypeVar("E")
 
 
 def is_tpdo1(can_id: int) -> bool:
@@ -103,18 +110,13 @@ class FilterStats:
         return {k: v for k, v in vars(self).items() if not k.startswith("_")}
 
 
-class BusFilter:
-    """Forwards frames between ``drives`` and ``master`` in two threads, applying ``config``."""
+class _Bridge(Generic[E]):
+    """The faults and the two forwarding threads (one a direction) of a filter between two
+    endpoints of type ``E``; a subclass says how one frame is forwarded (``_pump``)."""
 
-    def __init__(self, drives: can.BusABC, master: can.BusABC, config: FilterConfig,
-                 suppress_echo: bool = False) -> None:
+    def __init__(self, drives: E, master: E, config: FilterConfig) -> None:
         self.drives, self.master, self.config = drives, master, config
         self.stats = FilterStats()
-        self.suppress_echo = suppress_echo
-        # frames forwarded to a bus whose echo is still to come back on it, per bus
-        self._echo: dict[int, collections.Counter[tuple[int, bytes]]] = {
-            id(drives): collections.Counter(), id(master): collections.Counter()}
-        self._echo_lock = threading.Lock()
         self._rng = random.Random(config.seed)
         self._stop = threading.Event()
         self._threads = [
@@ -154,6 +156,44 @@ class BusFilter:
         self._rng = random.Random(config.seed)
         self.config = config
 
+    def _pump(self, src: E, dst: E, up: bool) -> None:
+        raise NotImplementedError
+
+    def _count(self, up: bool) -> None:
+        if up:
+            self.stats.forwarded_up += 1
+        else:
+            self.stats.forwarded_down += 1
+
+    def start(self) -> Self:
+        for t in self._threads:
+            t.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class BusFilter(_Bridge[can.BusABC]):
+    """Forwards frames between two python-can buses of any interface, applying ``config``."""
+
+    def __init__(self, drives: can.BusABC, master: can.BusABC, config: FilterConfig,
+                 suppress_echo: bool = False) -> None:
+        super().__init__(drives, master, config)
+        self.suppress_echo = suppress_echo
+        # frames forwarded to a bus whose echo is still to come back on it, per bus
+        self._echo: dict[int, collections.Counter[tuple[int, bytes]]] = {
+            id(drives): collections.Counter(), id(master): collections.Counter()}
+        self._echo_lock = threading.Lock()
+
     def _is_echo(self, bus: can.BusABC, msg: can.Message) -> bool:
         key = (msg.arbitration_id, bytes(msg.data))
         with self._echo_lock:
@@ -180,26 +220,64 @@ class BusFilter:
                 dst.send(out)
             except can.CanError:
                 continue  # a full queue on the far side is the far side's loss, not ours
+            self._count(up)
+
+
+class UdpBridge(_Bridge[GeneralPurposeUdpMulticastBus]):
+    """The filter between two udp_multicast groups, datagram by datagram, on python-can's own
+    transport of that interface (``GeneralPurposeUdpMulticastBus``, and its message packing for
+    a frame it damages). A frame whose id the faults do not match is forwarded as the bytes it
+    came in, without being made a ``can.Message`` and packed again; a datagram the bridge sent
+    comes back to it on that group and is known by its bytes. Why not :class:`BusFilter` on
+    two ``udp_multicast`` buses: it runs SCHED_FIFO beside the drives' emulator on the CPUs the
+    cycle does not use, and there it cost twice the emulator (61 % of a CPU on a host 1.5-2.8 x
+    slower than calm; python-can's ``recv`` of one frame 13-21 us, against 4-6 us for the
+    datagram alone). Together the two reached the kernel's real-time share (95 % of a CPU a
+    second; once it is used up, both wait out the second's last 50 ms), and the master saw
+    50 TPDO1 missing in a row. This bridge, on the same host: 46 % against the emulator's 45 %
+    (two-thread python-can bridge: 61-72 % against 25-31 %)."""
+
+    def __init__(self, drives: tuple[str, int], master: tuple[str, int],
+                 config: FilterConfig) -> None:
+        super().__init__(GeneralPurposeUdpMulticastBus(*drives, hop_limit=1),
+                         GeneralPurposeUdpMulticastBus(*master, hop_limit=1), config)
+        # datagrams sent to an endpoint's group whose echo is still to come back to it
+        self._echo: dict[int, collections.Counter[bytes]] = {
+            id(self.drives): collections.Counter(), id(self.master): collections.Counter()}
+        self._echo_lock = threading.Lock()
+
+    def _pump(self, src: GeneralPurposeUdpMulticastBus, dst: GeneralPurposeUdpMulticastBus,
+              up: bool) -> None:
+        mine, theirs = self._echo[id(src)], self._echo[id(dst)]
+        while not self._stop.is_set():
+            got = src.recv(0.05)
+            if got is None:
+                continue
+            data = got[0]
+            with self._echo_lock:
+                if mine[data] > 0:
+                    mine[data] -= 1
+                    continue
             if up:
-                self.stats.forwarded_up += 1
-            else:
-                self.stats.forwarded_down += 1
+                fields = msgpack.unpackb(data, raw=False)
+                if self.config.match(fields["arbitration_id"]):
+                    msg = can.Message(check=True, **fields)
+                    out = self.decide(msg)
+                    if out is None:
+                        continue
+                    if out is not msg:
+                        data = pack_message(out)
+            with self._echo_lock:
+                theirs[data] += 1
+            try:
+                dst.send(data)
+            except can.CanError:
+                continue  # as BusFilter
+            self._count(up)
 
-    def start(self) -> BusFilter:
-        for t in self._threads:
-            t.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2.0)
-
-    def __enter__(self) -> BusFilter:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    def shutdown(self) -> None:
+        self.drives.shutdown()
+        self.master.shutdown()
 
 
 def config_from_json(obj: Any) -> FilterConfig:
@@ -235,9 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("busfilter: error: udp_multicast only inside a private network namespace",
               file=sys.stderr)
         return 2
-    buses = [can.Bus(interface="udp_multicast", channel=g, port=port, fd=False)
-             for g, port in (a.drives, a.master)]
-    f = BusFilter(buses[0], buses[1], FilterConfig(), suppress_echo=True)
+    f = UdpBridge(a.drives, a.master, FilterConfig())
     f.start()
     print(json.dumps({"ready": True}), flush=True)
     try:
@@ -253,8 +329,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(json.dumps({"error": str(exc)}), flush=True)
     finally:
         f.stop()
-        for bus in buses:
-            bus.shutdown()
+        f.shutdown()
     return 0
 
 

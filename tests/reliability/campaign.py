@@ -8,6 +8,11 @@ with at least ``safe`` (bool: the gimbal ended holding or quick-stopped, drives 
 enabled on purpose), ``timing`` (lateness p99 us during the fault vs a quiet run in the same
 session, and misses), ``lost`` (what was lost, e.g. goals not acknowledged, log cycles missing).
 
+The table's first line gives the host's slowdown at the start (tests/bench/budget.py's
+reference loop against the calm build machine): the rig's real-time stand-ins (the drives'
+emulator and the bus filter, SCHED_FIFO) cost that much more of the CPUs they share with
+everything else, and on a host a few times slower than calm they leave the rest too little.
+
 usage: python -m tests.reliability.campaign --out out/reliability [--only NAME ...]
 """
 
@@ -34,6 +39,24 @@ class Fault:
     injection: str          # the real path the fault takes
     expect: str             # what the row must show to pass
     run: Callable[[Path], dict[str, Any]] | None = None  # None: needs the finished service
+
+
+def host_load() -> dict[str, float]:
+    """The host's slowdown now: budget.py's reference loop (us a call, median of 320) and its
+    ratio to the calm build machine's (>= 1)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "budget", Path(__file__).resolve().parents[1] / "bench" / "budget.py")
+    assert spec is not None and spec.loader is not None
+    budget = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("budget", budget)  # dataclasses look their module up by name
+    spec.loader.exec_module(budget)
+    load = budget.Load()
+    for _ in range(20):
+        load.sample()
+    return {"reference_us": round(load.reference_us, 1), "factor": round(load.factor, 2),
+            "calm_us": budget.REFERENCE_US}
 
 
 def _fuzz_validate_goal(out: Path, cases: int = 10_000) -> dict[str, Any]:
@@ -66,14 +89,14 @@ def _fuzz_validate_goal(out: Path, cases: int = 10_000) -> dict[str, Any]:
 
 
 FAULTS: tuple[Fault, ...] = (
-    Fault("tpdo-drop", "busfilter.BusFilter(drop=x) between emulator and master, "
+    Fault("tpdo-drop", "busfilter.UdpBridge(drop=x) between emulator and master, "
           "x = 1 %, 5 %, 20 %",
           "every missing TPDO1 bridged (event 'bridged'); below the health limit the loop "
           "keeps timing and tracking; at 3 in a row: quick stop, FAULT, cause names the node"),
-    Fault("tpdo-burst", "busfilter.BusFilter(burst_every=4000, burst_len=150): 50 TPDO1 of "
+    Fault("tpdo-burst", "busfilter.UdpBridge(burst_every=4000, burst_len=150): 50 TPDO1 of "
           "each node in a row (the rig's health limit is 50, not 3: VM relaxation)",
           "quick stop with cause 'node N: 3 TPDO1 missing in a row', FAULT, log complete"),
-    Fault("tpdo-corrupt", "busfilter.BusFilter(corrupt=p): one payload byte changed",
+    Fault("tpdo-corrupt", "busfilter.UdpBridge(corrupt=p): one payload byte changed",
           "FTC / limits keep the torque bounded; no crash on any payload; figures: max |tau|"),
     Fault("drive-fault", "sdo_faults.inject_drive_fault(node 2, 0x4310) mid-motion",
           "EMCY seen, health cause 'node 2: EMCY 0x4310', quick stop on all axes, FAULT; "
@@ -308,6 +331,7 @@ def run(out: Path, only: Sequence[str] = (), queries: int = 2000) -> list[dict[s
     if unknown:
         raise ValueError(f"unknown fault(s): {', '.join(unknown)}")
     out.mkdir(parents=True, exist_ok=True)
+    host = host_load()  # before anything of the campaign runs
     want = [f for f in FAULTS if not only or f.name in only]
     live_names = [f.name for f in want if f.name in LIVE]
     live = run_live(out, live_names, queries) if live_names else {}
@@ -344,12 +368,14 @@ def run(out: Path, only: Sequence[str] = (), queries: int = 2000) -> list[dict[s
             row |= f.run(out)
             row["status"] = "pass" if row.get("safe") else "FAIL"
         rows.append(row)
-    summary = {"quiet_p99_us": quiet, "quiet_windows_p99_us": quiet_all,
+    summary = {"host": host, "quiet_p99_us": quiet, "quiet_windows_p99_us": quiet_all,
                "session_seconds": live.get("seconds"), "setup": live.get("setup"),
                "log": logfig}
     (out / "campaign.json").write_text(json.dumps({"summary": summary, "rows": rows},
                                                   indent=2, default=str))
-    lines = [f"Quiet lateness p99 (median of the quiet windows {quiet_all} us): {quiet} us; "
+    lines = [f"Host {host['factor']} x slower than the calm build machine (reference loop "
+             f"{host['reference_us']} us against {host['calm_us']}). "
+             f"Quiet lateness p99 (median of the quiet windows {quiet_all} us): {quiet} us; "
              f"live session {live.get('seconds')} s.", "",
              "| fault | injected through | what happened | loop timing | lost | ended safe |",
              "| --- | --- | --- | --- | --- | --- |"]

@@ -9,6 +9,10 @@ wrong types, NaN/inf, huge and tiny numbers, unknown keys, wrong lengths, nestin
   exception, or an accepted goal outside the limits, is a failure;
 - :func:`check_reply`: one reply of the service to a fuzzed payload is a JSON object with a
   boolean ``ok``, and ``error`` (a non-empty string) when not ok.
+
+:func:`draw` takes a strategy's cases into a list ahead of time, for the live session: drawn
+inside the row, hypothesis's own work (1.7 ms a case on a host 2-3 x slow) competed with the
+rig's real-time stand-ins for the driver's CPU, and the row ran over 8 minutes.
 """
 
 from __future__ import annotations
@@ -17,12 +21,13 @@ import json
 import math
 from typing import Any
 
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from gimbal_rt.planner import Goal, GoalError, PlannerConfig, validate_goal
 from gimbal_rt.planner.goals import GOAL_FIELDS
 
-__all__ = ["goal_objects", "payloads", "check_validate_goal", "check_reply"]
+__all__ = ["goal_objects", "payloads", "draw", "check_validate_goal", "check_reply"]
 
 _numbers = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
@@ -73,6 +78,21 @@ def payloads() -> st.SearchStrategy[bytes]:
         st.sampled_from([b"", b"{", b"null", b"[]", b'{"command": "explode"}',
                          b'{"command": 1}', b"\xff\xfe", b'{"target": [1, 1, 0]}' * 3]),
     )
+
+
+def draw(strategy: st.SearchStrategy[Any], n: int) -> list[Any]:
+    """``n`` cases of ``strategy``, the same ones every run (derandomized), as ``@given`` with
+    ``max_examples=n`` would have passed them to a test that never fails (so never shrinks)."""
+    cases: list[Any] = []
+
+    @settings(max_examples=n, deadline=None, database=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(strategy)
+    def take(case: Any) -> None:
+        cases.append(case)
+
+    take()
+    return cases
 
 
 def check_validate_goal(obj: Any, cfg: PlannerConfig) -> Goal | None:

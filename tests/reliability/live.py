@@ -642,55 +642,39 @@ def row_goal_flood(rig: Rig, pairs: int = 3, seconds: float = 5.0) -> dict[str, 
             "safe": st["state"] in ("holding", "moving") and rig.svc.p.poll() is None}
 
 
-def row_command_fuzz(rig: Rig, queries: int, puts: int) -> dict[str, Any]:
-    from hypothesis import HealthCheck, given, settings
-
-    from tests.reliability.goal_fuzz import check_reply, payloads
+def row_command_fuzz(rig: Rig, queries: list[bytes], puts: list[bytes]) -> dict[str, Any]:
+    """``queries`` on ``command``, each reply checked, then ``puts`` on ``goal`` as fast as they
+    go; the payloads drawn before the rig started (goal_fuzz.draw says why)."""
+    from tests.reliability.goal_fuzz import check_reply
 
     assert rig.session is not None
     since = len(rig.events)
     a = rig.mark()
     seen: collections.Counter[str] = collections.Counter()
     bad: list[str] = []
-
-    @settings(max_examples=queries, deadline=None, database=None, derandomize=True,
-              suppress_health_check=list(HealthCheck))
-    @given(payloads())
-    def ask(payload: bytes) -> None:
+    t0 = time.monotonic()
+    for payload in queries:
         r = rig.query("command", payload, timeout=3.0)
         if "no_reply" in r or "zenoh_error" in r:
             seen["no_reply"] += 1
-            return
+            continue
         try:
             rep = check_reply(json.dumps(r).encode())
         except AssertionError:
             bad.append(repr(payload)[:80])
-            return
+            continue
         seen["ok" if rep["ok"] else "refused"] += 1
-
-    t0 = time.monotonic()
-    ask()
     t_q = time.monotonic() - t0
-    sent_puts = 0
-
-    @settings(max_examples=puts, deadline=None, database=None, derandomize=True,
-              suppress_health_check=list(HealthCheck))
-    @given(payloads())
-    def put(payload: bytes) -> None:
-        nonlocal sent_puts
-        assert rig.session is not None
-        rig.session.put(f"gimbal/{GID}/goal", payload)
-        sent_puts += 1
-
     t0 = time.monotonic()
-    put()
+    for payload in puts:
+        rig.session.put(f"gimbal/{GID}/goal", payload)
     t_p = time.monotonic() - t0
     rig.query("command", {"command": "stop"})
     time.sleep(0.5)
     b = rig.mark()
     stops = [e for e in rig.events[since:] if e.get("kind") == "quick_stop"]
-    return {"queries": queries, "replies": dict(seen), "bad_replies": bad,
-            "query_seconds": round(t_q, 1), "goal_puts": sent_puts, "put_seconds": round(t_p, 1),
+    return {"queries": len(queries), "replies": dict(seen), "bad_replies": bad,
+            "query_seconds": round(t_q, 1), "goal_puts": len(puts), "put_seconds": round(t_p, 1),
             "quick_stops": [e.get("cause") for e in stops], "state": b["state"],
             "service_alive": rig.svc.p.poll() is None, "windows": [_window("fuzz", a, b)],
             "safe": not bad and not stops and b["state"] in ("holding", "moving")
@@ -762,9 +746,11 @@ def row_service_sigkill(rig: Rig) -> dict[str, Any]:
     rec: dict[str, Any] = {"file": killed_file.name if killed_file else None}
     if killed_file is not None:
         out = killed_file.with_name(killed_file.stem + "-recovered.mcap")
+        # 3.4 s for a 15 MB log on an idle host; past 120 s in three runs of 2026-12-19, born
+        # on the CPUs the rig's SCHED_FIFO stand-ins had all but filled on a slow host
         r = subprocess.run([PY, "-m", "gimbal_rt.cli", "log", "recover", str(killed_file),
                             "-o", str(out)], capture_output=True, text=True, cwd=ROOT,
-                           timeout=120)
+                           timeout=600)
         rec.update(code=r.returncode, output=(r.stdout + r.stderr).strip()[-400:],
                    recovered=str(out) if r.returncode == 0 else None)
     return {"restarts": rig.sup.restarts, "ready_again": ready,
@@ -825,13 +811,20 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
     work.mkdir(parents=True)
     if len(CPUS) > 1:
         os.sched_setaffinity(0, CPUS[:-1])  # before any thread of this process
-    rig = Rig(work)
     res: dict[str, Any] = {"rows": {}, "setup": {}, "cpus": CPUS}
+    cases: list[bytes] = []
+    if not only or "command-fuzz" in only:
+        from tests.reliability.goal_fuzz import draw, payloads
+
+        t0 = time.monotonic()
+        cases = draw(payloads(), max(queries, puts))  # before the rig takes the CPUs
+        res["setup"]["fuzz_cases_drawn_s"] = round(time.monotonic() - t0, 1)
+    rig = Rig(work)
     t_start = time.monotonic()
     try:
-        res["setup"] = {"emulator": rig.start_emulator(), "filter": rig.start_filter(),
-                        "service": rig.start_service()}
-        if not all(res["setup"].values()):
+        res["setup"] |= {"emulator": rig.start_emulator(), "filter": rig.start_filter(),
+                         "service": rig.start_service()}
+        if not all(res["setup"][k] for k in ("emulator", "filter", "service")):
             return res
         rig.connect()
         time.sleep(1.0)
@@ -846,7 +839,7 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
             ("heartbeat-loss", lambda: row_heartbeat_loss(rig)),
             ("emulator-restart", lambda: row_emulator_restart(rig)),
             ("goal-flood", lambda: row_goal_flood(rig)),
-            ("command-fuzz", lambda: row_command_fuzz(rig, queries, puts)),
+            ("command-fuzz", lambda: row_command_fuzz(rig, cases[:queries], cases[:puts])),
             ("zenoh-peer-lost", lambda: row_zenoh_peer_lost(rig)),
             ("service-sigkill", lambda: row_service_sigkill(rig)),
         ]
