@@ -390,6 +390,20 @@ def test_booting_enables_the_drives_in_its_own_cycles_and_then_sets_the_quantum(
     assert hw2.enable_calls == 2 and c2.state.running
 
 
+def test_the_loop_closes_only_on_a_cycle_whose_every_axis_was_measured() -> None:
+    """Drives enabled at cycle 4, link 2's TPDO1 missing at 4 and 5: HOLDING from cycle 6
+    (cycle._arm says why: a pose taken from what the hardware kept is one no log row has)."""
+    sc = _sc(goal=[{"at": 0.0, **GOAL}])
+    hw = _Booting(sc)
+    hw.stale = {4: {1}, 5: {1}}
+    c, ev, rec = _cycle(sc, hw)
+    c.run(8)
+    states = [(e.k, e.data["from"], e.data["to"]) for e in ev.events if e.kind == "state"]
+    assert states[0] == (6, "booting", "holding")
+    assert np.all(rec.record.tau[:6] == 0.0) and np.any(rec.record.tau[6:] != 0.0)
+    assert not [e for e in ev.events if e.kind == "bridged"]  # nothing stale once closed
+
+
 class _Stalling(_Bench):
     """One read that blocks for ``stall_s`` (a loop stalled by something else)."""
 

@@ -192,7 +192,12 @@ def test_replay_verify_passes_on_the_log_of_run(service_run: dict[str, Any],
     assert main(["replay", str(log), "--verify"]) == 0, capsys.readouterr().err
     out = capsys.readouterr().out
     n = int(out.split(" cycles identical")[0].split()[-1])
-    assert n >= 1500, out  # 1.7 s of goals and commands at 1 kHz, at the least
+    # every cycle the log has (a count of cycles in a wall-clock time is the host's: the clock
+    # skips the cycles of a stall), the goals' among them
+    with open(log, "rb") as f:
+        rows = sum(1 for _ in make_reader(f).iter_messages(topics=["/gimbal/cycle"]))
+    assert n == rows, out
+    assert _goal_cycle(log, "first") < n, out
 
 
 def _goal_cycle(log: Path, goal_id: str) -> int:

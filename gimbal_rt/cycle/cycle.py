@@ -633,14 +633,16 @@ class Cycle:
         """The states where the loop is not closed: what moves them on (after read)."""
         hw = self.hardware
         state = self.state
+        fr = self._fresh
         if state is State.BOOTING:
-            if hw.enabled:
+            enabled = hw.enabled
+            if enabled and fr[0] and fr[1] and fr[2]:  # _arm says why
                 self._arm(k)
-            elif not self._boot_enable:
+            elif not enabled and not self._boot_enable:
                 # drives not yet enabled: walk them there, with this and the next cycles
                 self._boot_enable = True
                 self._hw_enable()
-            else:
+            else:  # walking there, or enabled with an axis's TPDO1 still to come
                 cause = self._health()
                 if cause is not None:
                     self._enable_failed(k, cause)
@@ -653,7 +655,7 @@ class Cycle:
         elif state is State.FAULT and self._enable_wanted:
             cause = self._health()
             if cause is None:
-                if hw.enabled:
+                if hw.enabled and fr[0] and fr[1] and fr[2]:
                     self._emit(k, "enabled", {})
                     self._arm(k)
             elif self._enable_pending or cause != self.cause:
@@ -667,7 +669,16 @@ class Cycle:
 
     def _arm(self, k: int) -> None:
         """Close the loop: HOLDING at the spec's start pose the first time if it has one,
-        else at the current measurement (bumpless: integrators take the hold torque)."""
+        else at the current measurement (bumpless: integrators take the hold torque).
+
+        Called only on a cycle where every axis's measurement is this SYNC's (``fresh``). Why:
+        a stale axis holds what the hardware kept, which on a fieldbus may be a TPDO1 of an
+        earlier SYNC that came in late, between cycles, and was never a cycle's logged
+        ``q_meas`` (a fresh cycle logs what it read, a bridged one its prediction); a hold
+        pose taken from it was then a pose no log row has, and ``replay --verify`` differed at
+        the arming cycle (seen on a loaded host: 0.74 mrad on link 2, falling at 0.7 rad/s
+        while the drives came up). Holding at a measurement one cycle newer is also the
+        better pose."""
         self._enable_wanted = False
         self._enable_pending = False
         self.cause = None
