@@ -234,8 +234,8 @@ class UdpBridge(_Bridge[GeneralPurposeUdpMulticastBus]):
     slower than calm; python-can's ``recv`` of one frame 13-21 us, against 4-6 us for the
     datagram alone). Together the two reached the kernel's real-time share (95 % of a CPU a
     second; once it is used up, both wait out the second's last 50 ms), and the master saw
-    50 TPDO1 missing in a row. This bridge, on the same host: 46 % against the emulator's 45 %
-    (two-thread python-can bridge: 61-72 % against 25-31 %)."""
+    50 TPDO1 missing in a row. This bridge, on a host 1.8-2.3 x slower than calm: 36-40 %
+    against the emulator's 35-39 % (two-thread python-can bridge: 61-72 % against 25-31 %)."""
 
     def __init__(self, drives: tuple[str, int], master: tuple[str, int],
                  config: FilterConfig) -> None:
