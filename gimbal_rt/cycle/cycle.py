@@ -633,12 +633,10 @@ class Cycle:
         """The states where the loop is not closed: what moves them on (after read)."""
         hw = self.hardware
         state = self.state
-        fr = self._fresh
         if state is State.BOOTING:
-            enabled = hw.enabled
-            if enabled and fr[0] and fr[1] and fr[2]:  # _arm says why
+            if self._can_arm():
                 self._arm(k)
-            elif not enabled and not self._boot_enable:
+            elif not hw.enabled and not self._boot_enable:
                 # drives not yet enabled: walk them there, with this and the next cycles
                 self._boot_enable = True
                 self._hw_enable()
@@ -655,7 +653,7 @@ class Cycle:
         elif state is State.FAULT and self._enable_wanted:
             cause = self._health()
             if cause is None:
-                if hw.enabled and fr[0] and fr[1] and fr[2]:
+                if self._can_arm():
                     self._emit(k, "enabled", {})
                     self._arm(k)
             elif self._enable_pending or cause != self.cause:
@@ -667,18 +665,22 @@ class Cycle:
         self.cause = cause
         self._emit(k, "enable_failed", {"cause": cause})
 
+    def _can_arm(self) -> bool:
+        """The drives enabled and every axis's measurement this SYNC's (``fresh``): the only
+        cycles :meth:`_arm` may close the loop on. Why fresh: a stale axis holds what the
+        hardware kept, which on a fieldbus may be a TPDO1 of an earlier SYNC that came in late,
+        between cycles, and was never a cycle's logged ``q_meas`` (a fresh cycle logs what it
+        read, a bridged one its prediction); a hold pose taken from it was then a pose no log
+        row has, and ``replay --verify`` differed at the arming cycle (seen on a loaded host:
+        0.74 mrad on link 2, falling at 0.7 rad/s while the drives came up). Holding at a
+        measurement one cycle newer is also the better pose."""
+        fr = self._fresh
+        return self.hardware.enabled and fr[0] and fr[1] and fr[2]
+
     def _arm(self, k: int) -> None:
         """Close the loop: HOLDING at the spec's start pose the first time if it has one,
-        else at the current measurement (bumpless: integrators take the hold torque).
-
-        Called only on a cycle where every axis's measurement is this SYNC's (``fresh``). Why:
-        a stale axis holds what the hardware kept, which on a fieldbus may be a TPDO1 of an
-        earlier SYNC that came in late, between cycles, and was never a cycle's logged
-        ``q_meas`` (a fresh cycle logs what it read, a bridged one its prediction); a hold
-        pose taken from it was then a pose no log row has, and ``replay --verify`` differed at
-        the arming cycle (seen on a loaded host: 0.74 mrad on link 2, falling at 0.7 rad/s
-        while the drives came up). Holding at a measurement one cycle newer is also the
-        better pose."""
+        else at the current measurement (bumpless: integrators take the hold torque); only
+        where :meth:`_can_arm`."""
         self._enable_wanted = False
         self._enable_pending = False
         self.cause = None
