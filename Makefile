@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test bench reliability lint derive clean
+.PHONY: demo test bench reliability lint derive clean chromium
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,8 +17,21 @@ lint: $(STAMP)
 	$(BIN)/ruff check gimbal_rt drive_emulator protocol tests
 	$(BIN)/mypy
 
-test: lint
+test: lint chromium
 	$(BIN)/python -m pytest -q tests --ignore=tests/bench
+
+# Debian's Chromium renders the HTML report in a test (headless, loopback only): installed here
+# where it is missing and we are root, as a fresh machine needs; otherwise the test says so.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "make: installing Debian's chromium for the report test (apt-get)"; \
+	    apt-get update -qq >/dev/null && apt-get install -y -qq chromium >/dev/null && \
+	      echo "make: chromium installed: $$(command -v chromium)" || \
+	      echo "make: could not install chromium (the report screenshot test will say so)"; \
+	  else \
+	    echo "make: chromium missing and not root: sudo apt-get install -y chromium"; \
+	  fi; }
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s tests/bench --benchmark-columns=min,median,mean,max,rounds
