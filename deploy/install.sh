@@ -3,7 +3,8 @@
 #   - system user and group `gimbal` (no login, no home);
 #   - a virtual environment in $PREFIX/.venv with the package (PREFIX=/opt/gimbal-rt);
 #   - the default configuration in /etc/gimbal-rt/ (gimbal-rt.toml, zenoh/*.json5), never
-#     overwriting a file that is already there (the new one goes beside it as *.dist);
+#     overwriting a file that is already there (the new one goes beside it as *.dist); the
+#     site files among them are templates without a password (gimbal-rt zenoh-credentials);
 #   - the systemd units and the log-retention rule, then enables gimbal-rt.service
 #     (with --bench also the vcan0 interface and the emulated drives).
 # Safe to run again: every step checks first and only does what is missing or changed.
@@ -21,7 +22,7 @@ DRY=0
 BENCH=0
 ENABLE=1
 
-usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -97,6 +98,9 @@ put "$DEPLOY/gimbal-rt.toml" "$ETC/gimbal-rt.toml" 0640 config
 for f in "$DEPLOY"/zenoh/*.json5; do
     put "$f" "$ETC/zenoh/$(basename "$f")" 0640 config
 done
+echo "note: zenoh/service-site.json5, operator-site.json5, router.json5 are templates with a" \
+     "placeholder password (refused at start): write a site's with" \
+     "'$PREFIX/.venv/bin/gimbal-rt zenoh-credentials' (deploy/README.md)"
 
 echo "== systemd units"
 for u in gimbal-rt.service drive-emulator.service gimbal-vcan.service; do

@@ -1,20 +1,21 @@
 """``drive-emulator``: the three emulated drives as a process on a python-can bus.
 
-Owns the command line (python-can's -i/-c/-b, ``--nodes``, ``--scenario``, ``--period``,
-``--duration``) and running the emulator until SIGINT/SIGTERM (or ``--duration`` seconds of
-wall time). Prints the nodes, the bus and the bus load of the drives' default PDO set at
-start-up. Every error a user can cause (arguments, the scenario, the bus): one line on stderr
-naming the culprit, exit code 2, no traceback; all of them but a bus that dies while running are
-found before the bus is opened.
+Owns the command line (python-can's -i/-c/-b, ``--nodes``, ``--scenario``, ``--plant``,
+``--period``, ``--duration``) and running the emulator until SIGINT/SIGTERM (or
+``--duration`` seconds of wall time). Prints the nodes, the bus, the plant's hash and the bus
+load of the drives' default PDO set at start-up. Every error a user can cause (arguments, the
+scenario, the plant file, the bus): one line on stderr naming the culprit, exit code 2, no
+traceback; all of them but a bus that dies while running are found before the bus is opened.
 
 Layering: drive_emulator may use protocol and gimbal_rt.model; its command line
 (drive_emulator/cli.py) may also import gimbal_rt.sim.scenario, the one reader of the scenario
 format. This module reads ``--scenario`` with it (so the file means here what it means to
 ``gimbal-rt sim``) and takes into the :class:`EmulatorConfig` what concerns the drives: the
-seed, the initial ``q``/``qd``, ``[sensors]``, the ``[[fault]]`` entries, and the period (the
-scenario's cycle, ``gimbal_rt.sim.scenario.DT``). The rest of the file (controller, planner,
-goals, set-points) is the controller's business: checked by the reader, ignored here. The
-emulator library itself never imports gimbal_rt.sim.
+seed, the initial ``q``/``qd``, ``[sensors]``, the ``[[fault]]`` entries, ``[plant]`` (the
+physics the drives simulate; ``--plant FILE`` over it, default the shipped parameters), and the
+period (the scenario's cycle, ``gimbal_rt.sim.scenario.DT``). The rest of the file
+(controller, planner, goals, set-points) is the controller's business: checked by the
+reader, ignored here. The emulator library itself never imports gimbal_rt.sim.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from types import FrameType
 from typing import NoReturn
@@ -34,6 +36,7 @@ from typing import NoReturn
 import can
 
 from drive_emulator.emulator import DriveEmulator, EmulatorConfig
+from gimbal_rt.model.params import default_params, load_params
 from gimbal_rt.sim.scenario import DT, Scenario, load_scenario
 from protocol.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from protocol.busload import bus_load, format_load, pdo_frame_rates
@@ -67,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario TOML (the format of gimbal-rt sim): the drives take its seed, "
                         "[initial] q and qd, [sensors] and [[fault]] sensor faults, and run at "
                         "its period")
+    p.add_argument("--plant", type=Path, default=None, metavar="FILE",
+                   help="parameter file of the gimbal the drives simulate (format of "
+                        "gimbal_rt/data/gimbal_params.toml, with friction; over the scenario's "
+                        "[plant]; default: the shipped parameters)")
     p.add_argument("--period", type=float, default=None,
                    help=f"simulated seconds per SYNC (default {DEFAULT_PERIOD:g}; with "
                         "--scenario: the scenario's)")
@@ -81,7 +88,7 @@ def emulator_config(scenario: Scenario, nodes: Sequence[int] = (1, 2, 3)) -> Emu
     """What ``scenario`` says about the drives' world, for the drives ``nodes``."""
     return EmulatorConfig(nodes=tuple(nodes), period=DT, q0=scenario.q0, qd0=scenario.qd0,
                           seed=scenario.seed, sensors=scenario.sensors,
-                          faults=tuple(scenario.faults))
+                          faults=tuple(scenario.faults), params=scenario.plant)
 
 
 def config_from_scenario(path: str | Path, nodes: Sequence[int] = (1, 2, 3)) -> EmulatorConfig:
@@ -93,13 +100,15 @@ def _config(args: argparse.Namespace) -> EmulatorConfig:
     """The emulator's config from the arguments; ValueError naming the culprit."""
     if args.duration is not None and not 0.0 < args.duration <= MAX_DURATION:
         raise ValueError(f"--duration: must be in (0, {MAX_DURATION:g}] s, got {args.duration}")
+    plant = load_params(args.plant) if args.plant is not None else None
     if args.scenario is None:
         period = DEFAULT_PERIOD if args.period is None else args.period
-        return EmulatorConfig(nodes=tuple(args.nodes), period=period)
+        return EmulatorConfig(nodes=tuple(args.nodes), period=period, params=plant)
     if args.period is not None and args.period != DT:
         raise ValueError(f"--period: the scenario {args.scenario} runs at {DT:g} s per SYNC, "
                          f"got {args.period:g} (leave --period out)")
-    return config_from_scenario(args.scenario, args.nodes)
+    cfg = config_from_scenario(args.scenario, args.nodes)
+    return cfg if plant is None else replace(cfg, params=plant)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -125,9 +134,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         layouts = default_layouts(load_dictionary(cfg.nodes[0]))
         load = bus_load(pdo_frame_rates(layouts, len(cfg.nodes), cfg.period, heartbeat_ms=100),
                         bus_cfg.bitrate)
+        plant = (cfg.params if cfg.params is not None else default_params()).hash
         print(f"drive-emulator: nodes {' '.join(map(str, cfg.nodes))} on {bus_cfg.interface} "
               f"{bus_cfg.resolved_channel!r}, {cfg.period * 1e3:g} ms per SYNC, seed {cfg.seed}, "
-              f"{len(cfg.faults)} scenario sensor fault(s)", flush=True)
+              f"{len(cfg.faults)} scenario sensor fault(s), plant {plant}", flush=True)
         print(format_load(load, "default PDO set bus load"), flush=True)
         if args.duration is not None:
             timer = threading.Timer(args.duration, stop.set)

@@ -5,9 +5,18 @@ communication), the SDO server over its object store, PDOs (mapping changeable b
 pre-operational, compiled to one ``struct`` each), heartbeat producer and consumer, EMCY with
 error register and 0x603F, the power state machine and what each state does to the torque
 (CST, CSP through the cascade, quick stop ramps, fault reaction), and the drive monitoring
-(over-speed, following error, SYNC loss, RPDO deadline, heartbeat loss, injected faults).
+(over-speed, following error, SYNC loss, RPDO deadline, heartbeat loss, injected faults), and
+the holding brake (0x60FE:01 bit 0, 0x2050): engaged whenever the power stage is off (not
+OPERATION ENABLED, nor ramping down in QUICK STOP ACTIVE / FAULT REACTION ACTIVE: it engages at
+the end of the ramp, as real drives do) and for 0x2050:02 ms after entering OPERATION ENABLED
+(default 0); engaged, it holds the joint where it engaged against
+a load up to its holding torque 0x2050:01 (a stiff PID lock on the drive's own sensors, taking
+at engagement the torque the motor held, so that nothing sags) and slips beyond, a friction of
+that torque. Its torque is added to the motor's (0x6077 reports the motor's alone).
 Must not own the physics or the sensors (the emulator's :class:`Host` holds them and hands each
-SYNC's readings in) nor read a clock: time is the SYNC count, or ``now`` passed to ``tick``.
+SYNC's readings in) nor read a clock: time is the SYNC count, or ``now`` passed to ``tick``
+(the drive's own clock: heartbeats, SYNC watchdog and RPDO deadline run on it, so they
+fire when the master, and with it the SYNCs, is gone).
 
 SYNC semantics (docs/design.md): the targets received since the previous SYNC take effect at the
 SYNC, the sensors are latched at the SYNC, the TPDOs go out right after, and the torque that
@@ -25,7 +34,7 @@ from typing import Protocol
 
 import can
 
-from drive_emulator.cascade import CascadeGains, PidCascade
+from drive_emulator.cascade import VELOCITY_BANDWIDTH, CascadeGains, PidCascade
 from drive_emulator.cia402 import POWERED, PowerStateMachine
 from drive_emulator.objects import ObjectStore, SdoAbort
 from drive_emulator.sdo import SdoServer
@@ -62,6 +71,10 @@ log = logging.getLogger(__name__)
 
 INJECTABLE_FAULTS = (Emcy.OVER_TEMPERATURE, Emcy.FOLLOWING_ERROR, Emcy.OVER_SPEED)
 #: 0x1006 values accepted (us) besides 0: what real drives' SYNC units typically take.
+#: rad/s: the holding brake's lock (well under the 1 kHz SYNC rate, far above the cascade's)
+BRAKE_BANDWIDTH = 250.0
+#: rad/s: the zero of the stop ramp's PI velocity loop (below the cascade's 100 rad/s bandwidth)
+RAMP_ZERO = 50.0
 CYCLE_RANGE_US = (250, 100_000)
 _EMCY = struct.Struct("<HBIB")  # code, error register, SYNC counter, reserved
 _SUPPORTED_MODES = (Mode.NO_MODE, Mode.CSP, Mode.CST)
@@ -111,7 +124,7 @@ class _Pdo:
 
     __slots__ = ("receive", "number", "cob_id", "valid", "tt", "codec", "slots", "getter",
                  "dlc", "msg", "last", "pending", "count", "last_k", "sent", "inhibit_syncs",
-                 "event_syncs", "deadline_syncs", "rx_k", "armed")
+                 "event_syncs", "deadline_s", "rx_seen", "rx_t", "armed")
 
     def __init__(self, receive: bool, number: int) -> None:
         self.receive = receive
@@ -131,8 +144,9 @@ class _Pdo:
         self.sent = False
         self.inhibit_syncs = 0
         self.event_syncs = 0
-        self.deadline_syncs = 0
-        self.rx_k = 0
+        self.deadline_s = 0.0  # RPDO deadline (0x1400+n:05), s of the drive's own time
+        self.rx_seen = False  # received since the last tick
+        self.rx_t: float | None = None  # tick time of the last reception
         self.armed = False
 
 
@@ -185,6 +199,8 @@ class DriveNode:
         self.S_SYNC = s(0x2030)
         self.S_SWD = s(0x2031)
         self.S_TRUE_Q = s(0x2041)
+        self.S_OUTPUTS = s(0x60FE, 1)
+        self.S_BRAKE_T, self.S_BRAKE_DELAY = s(0x2050, 1), s(0x2050, 2)
         self.sdo = SdoServer(store)
         self.sm = PowerStateMachine()
         self.cascade = PidCascade(CascadeGains(0.0, 0.0, 0.0, 0.0), host.period)
@@ -205,6 +221,20 @@ class DriveNode:
         self._last_sync_t: float | None = None
         self._hb_seen = False
         self._last_hb_t: float | None = None
+        # The brake's lock, tuned on the link inertia the factory velocity gain implies
+        # (kv = VELOCITY_BANDWIDTH J, drive_emulator.cascade): fixed, not the user's 0x2010.
+        j = (gains.kv if gains is not None and gains.kv > 0.0 else 1.0) / VELOCITY_BANDWIDTH
+        w = BRAKE_BANDWIDTH
+        self._brake_k = j * w * w  # N m/rad
+        self._brake_d = 1.6 * j * w  # N m s/rad
+        self._brake_ki = 0.2 * j * w * w * w  # N m/(rad s)
+        self._braked = False  # the brake engaged at the last SYNC
+        self._release_k = 0  # SYNC from which the brake is released (in OPERATION ENABLED)
+        self._lock_q = 0.0
+        self._lock_i = 0.0
+        self._motor_tau = 0.0  # the motor's torque over the last period
+        self._sync_k = 0  # host.k at the last SYNC
+        self._ramp_i = 0.0  # the stop ramp's integrator (N m)
         self._install_hooks()
 
     # ------------------------------------------------------------------ set-up
@@ -282,8 +312,9 @@ class DriveNode:
             pdo.inhibit_syncs = math.ceil(int(g(comm, 3)) * 1e-4 / period - 1e-9)
             pdo.event_syncs = math.ceil(int(g(comm, 5)) * 1e-3 / period - 1e-9)
         else:
-            pdo.deadline_syncs = math.ceil(int(g(comm, 5)) * 1e-3 / period - 1e-9)
+            pdo.deadline_s = int(g(comm, 5)) * 1e-3
             pdo.armed = False
+            pdo.rx_t = None
 
     def _rebuild_all(self) -> None:
         for p in (*self.rpdos, *self.tpdos):
@@ -487,6 +518,7 @@ class DriveNode:
                     p.sent = False
                     p.pending = None
                     p.armed = False
+                    p.rx_t = None
         elif command in (NmtCommand.STOP, NmtCommand.PRE_OPERATIONAL):
             if self.nmt == NmtState.OPERATIONAL and self.sm.powered:
                 self.fault(Emcy.COMMUNICATION)
@@ -516,6 +548,9 @@ class DriveNode:
             self._emcy(Emcy.PDO_LENGTH, int(self.v[self.S_ERRREG]) | ErrorRegister.GENERIC
                        | ErrorRegister.COMMUNICATION)
             return
+        # the deadline watches reception (tick), not the SYNCs: a dead master sends neither
+        pdo.rx_seen = True
+        pdo.armed = True
         if pdo.tt <= 240:
             pdo.pending = data  # takes effect at the next SYNC
             return
@@ -528,8 +563,6 @@ class DriveNode:
         v = self.v
         for s, x in zip(pdo.slots, pdo.codec.unpack_from(data), strict=True):
             v[s] = x
-        pdo.rx_k = self.host.k
-        pdo.armed = True
 
     def on_heartbeat_seen(self) -> None:
         self._hb_seen = True
@@ -555,9 +588,15 @@ class DriveNode:
             self._emcy(Emcy.RESET, 0)
         if sm.state in POWERED and before not in POWERED:
             self.cascade.reset()
+        if sm.state is _ST_OE and before is not _ST_OE:
+            self._release_k = self.host.k + math.ceil(
+                int(self.v[self.S_BRAKE_DELAY]) * 1e-3 / self.host.period - 1e-9)
         if sm.state is _ST_QSA:
             self._ramp_k = self.host.k
             self._stopped = False
+            # at rest the motor's torque is the load's (a link held against gravity stays held)
+            self._ramp_i = self._motor_tau if abs(self._last_qd) < float(
+                self.v[self.S_STILL]) else 0.0
 
     def _apply_mode(self) -> None:
         mode = int(self.v[self.S_MODE])
@@ -577,6 +616,7 @@ class DriveNode:
         self.v[self.S_ERRREG] = register
         self._emcy(code, register)
         self._fra_k = self.host.k
+        self._ramp_i = 0.0  # a fault: the motor's last torque says nothing
         if not self.sm.powered_at_fault:
             self.transitions.append(self.sm.fault_reaction_done())
         self._update_statusword()
@@ -596,8 +636,21 @@ class DriveNode:
 
     # ------------------------------------------------------------------ SYNC
     def _brake(self, qd: float, limit: float) -> float:
-        u = -self.cascade.kv * qd
-        return limit if u > limit else -limit if u < -limit else u
+        """The stop ramp: a PI velocity loop to standstill (the drive's own, as a real drive
+        stops a load: the integrator takes gravity); conditional integration at the limit."""
+        kv = self.cascade.kv
+        integ = self._ramp_i - RAMP_ZERO * kv * qd * self.host.period
+        u = integ - kv * qd
+        if u > limit:
+            if qd > 0.0:
+                self._ramp_i = integ
+            return limit
+        if u < -limit:
+            if qd < 0.0:
+                self._ramp_i = integ
+            return -limit
+        self._ramp_i = integ
+        return u
 
     def on_sync(self, pcount: int, q: float, qd: float) -> float:
         """One SYNC: targets take effect, sensors (this axis' readings) latched, TPDOs out.
@@ -617,11 +670,6 @@ class DriveNode:
                     p.pending = None
             self._controlword(int(v[self.S_CW]))
             self._apply_mode()
-            if sm.state in POWERED:
-                for p in self.rpdos:
-                    if p.armed and p.deadline_syncs and k - p.rx_k > p.deadline_syncs:
-                        p.armed = False
-                        self.fault(Emcy.RPDO_TIMEOUT)
         st = sm.state
         if st is not _ST_FRA and st is not _ST_FAULT and abs(qd) > float(v[self.S_VMAX]):
             self.fault(Emcy.OVER_SPEED)
@@ -679,10 +727,45 @@ class DriveNode:
         v[self.S_VEL] = self.scaling.velocity_from_si(qd)
         v[self.S_TQA] = self.scaling.torque_from_si(tau)
         v[self.S_SYNC] = k & 0xFFFFFFFF
+        motor = tau
+        if k < self._sync_k:  # the emulator restarted its physics (0x2040): a new pose
+            self._braked = False
+            self._release_k = 0  # enabled then: released (the simulation's time 0)
+        self._sync_k = k
+        st = sm.state  # after this SYNC's transitions: a ramp that ended brakes at once
+        if (st is not _ST_OE and st is not _ST_QSA and st is not _ST_FRA
+                or k < self._release_k):
+            tau += self._hold(q, qd, tau)
+            v[self.S_OUTPUTS] = int(v[self.S_OUTPUTS]) | 1
+        else:
+            self._braked = False
+            v[self.S_OUTPUTS] = int(v[self.S_OUTPUTS]) & ~1
+        self._motor_tau = motor
         self._update_statusword()
         if operational:
             self._transmit_tpdos(k)
         return tau
+
+    def _hold(self, q: float, qd: float, motor: float) -> float:
+        """The holding brake's torque this period with the motor's ``motor`` (see the module
+        docstring): stuck, it makes the joint's torque (motor + brake) that of a stiff lock
+        whose integrator carries the load (stiction: the motor's torque changes nothing);
+        beyond its holding torque it slips."""
+        limit = int(self.v[self.S_BRAKE_T]) * 1e-3
+        if not self._braked:  # engages here: locked at this pose, taking the motor's load
+            self._braked = True
+            self._lock_q = q
+            self._lock_i = self._motor_tau
+        e = q - self._lock_q
+        integ = self._lock_i - self._brake_ki * e * self.host.period
+        b = integ - self._brake_k * e - self._brake_d * qd - motor
+        if -limit <= b <= limit:
+            self._lock_i = integ
+            return b
+        # slipping: a friction of the holding torque, locked again where it comes to rest
+        self._lock_q = q
+        self._lock_i = motor + (limit if b > 0.0 else -limit)
+        return -limit if b < 0.0 else limit
 
     def _transmit_tpdos(self, k: int) -> None:
         v = self.v
@@ -717,8 +800,9 @@ class DriveNode:
     # ------------------------------------------------------------------ time
     def tick(self, now: float) -> None:
         """Time-based services at time ``now`` (s, any monotonic clock): heartbeat producer,
-        SYNC watchdog, heartbeat consumer. Never called in lockstep unless the caller wants
-        heartbeats; a SYNC or heartbeat seen since the last tick counts as seen at ``now``.
+        SYNC watchdog, RPDO deadline, heartbeat consumer. Never called in lockstep unless the
+        caller wants heartbeats; a SYNC, heartbeat or RPDO seen since the last tick counts as
+        seen at ``now``.
         """
         v = self.v
         if self._sync_seen:
@@ -727,6 +811,10 @@ class DriveNode:
         if self._hb_seen:
             self._hb_seen = False
             self._last_hb_t = now
+        for p in self.rpdos:
+            if p.rx_seen:
+                p.rx_seen = False
+                p.rx_t = now
         if self.nmt == NmtState.BOOTUP:
             return
         hb = int(v[self.S_HB])
@@ -746,6 +834,14 @@ class DriveNode:
                 and now - self._last_sync_t > limit):
             self._last_sync_t = None
             self.fault(Emcy.SYNC_LOSS)
+        # RPDO deadline (0x1400+n:05) on this drive's own clock, so that it fires with no SYNC
+        # either (the master gone), whatever the SYNC watchdog says
+        if self.nmt == NmtState.OPERATIONAL:
+            for p in self.rpdos:
+                rx_t = p.rx_t
+                if p.armed and p.deadline_s and rx_t is not None and now - rx_t > p.deadline_s:
+                    p.armed = False
+                    self.fault(Emcy.RPDO_TIMEOUT)
         hbc = int(v[self.S_HBC]) & 0xFFFF
         if hbc and self._last_hb_t is not None and now - self._last_hb_t > hbc * 1e-3:
             self._last_hb_t = None

@@ -10,8 +10,8 @@ from it; ``OSError``; ``MemoryError``; the bus: ``can.CanError``; the drives:
 ``gimbal-rt COMMAND: error: CULPRIT: what``, and exit code 2, never a traceback; usage errors
 too (:class:`OneLineParser`). Anything else is a bug and keeps its traceback; so does every
 error with ``GIMBAL_RT_TRACEBACK=1`` in the environment (a ValueError can be a bug too).
-Sub-commands check what they can before anything long starts; :func:`check_writable` is their
-check of an output file.
+Sub-commands check what they can before anything long starts
+(gimbal_rt.cliutil.check_writable is their check of an output file); none imports this module.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, NoReturn
 
 # Modules that register sub-commands, in the order they appear in --help.
@@ -29,6 +28,8 @@ COMMAND_MODULES = (
     "gimbal_rt.synthesis.cli",
     "gimbal_rt.sim.cli",
     "gimbal_rt.model.openloop",
+    "gimbal_rt.model.family",
+    "gimbal_rt.identify.cli",
     "gimbal_rt.demo",
     "gimbal_rt.service.cli",
     "gimbal_rt.log.cli",
@@ -42,28 +43,6 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def check_writable(path: str | Path, option: str) -> None:
-    """Refuse, before a run starts, an output file the run could not write at its end.
-
-    An existing file is opened for append (never truncated: the run overwrites it only when it
-    has something to write); a new one is created and removed again, which checks the folder.
-    Raises ``ValueError("OPTION PATH: cannot write (why)")``.
-    """
-    p = Path(path)
-    try:
-        if p.is_dir():
-            raise IsADirectoryError(21, "is a directory", str(p))
-        if p.exists():
-            with p.open("a"):
-                pass
-        else:
-            with p.open("x"):
-                pass
-            p.unlink()
-    except OSError as exc:
-        raise ValueError(f"{option} {p}: cannot write ({exc.strerror or exc})") from None
 
 
 def user_error(exc: BaseException, args: argparse.Namespace | None = None) -> str | None:

@@ -26,11 +26,11 @@ def _run(scenario: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gimbal_rt.cli import check_writable
+    from gimbal_rt.cliutil import check_writable
     from gimbal_rt.model import openloop
     from gimbal_rt.sim.plots import plot_run
     from gimbal_rt.sim.scenario import load_scenario
-    from gimbal_rt.sim.summary import _json_default
+    from gimbal_rt.sim.summary import json_default
 
     out = Path(args.out)
     scenarios = Path(args.scenarios)
@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     log = out / (Path(MAIN).stem + ".mcap")  # every cycle and bus frame, MCAP (gimbal_rt.log)
     main = run_scenario_logged(loaded[MAIN], bus=True, out=log)
     (out / "summary.json").write_text(json.dumps(main.summary, indent=2,
-                                                 default=_json_default) + "\n")
+                                                 default=json_default) + "\n")
     page = write_report(log, out / "report")
     files = plot_run(main.record, main.summary, out)
     rows = [(MAIN, main.summary)]

@@ -35,7 +35,8 @@ from gimbal_rt.cycle import (
     field_slice,
     state_from_code,
 )
-from gimbal_rt.cycle.clock import HIST_BINS_US, PhaseGuard
+from gimbal_rt.cycle.phase import PhaseGuard
+from gimbal_rt.cycle.timing import HIST_BINS_US
 from gimbal_rt.model import default_params
 from gimbal_rt.planner import FeedForward, Planner, PlannerConfig
 from gimbal_rt.sim.hardware import ModelHardware
@@ -301,16 +302,27 @@ def test_health_cause_quick_stops_then_fault_then_reset_holds_the_current_pose()
     assert state_from_code(rec.record.state[-1]) is State.MOVING
 
 
-def test_stop_holds_where_it_is_and_overruns_in_a_row_are_a_cause() -> None:
+def test_stop_decelerates_to_rest_then_holds_and_overruns_in_a_row_are_a_cause() -> None:
+    # stop: no longer a step to the reference's pose (a jump in velocity) but a deceleration
+    # at half the planner's acceleration limit (gimbal_rt.cycle.cycle STOP_DECEL), then held
     sc = _sc(duration=2.0, goal=[{"at": 0.0, **{**GOAL, "arrive": 1.5}}])
     c, ev, rec = _cycle(sc, _Bench(sc))
     c.run(200)
-    c.inbox.put({"command": "stop"})
+    ticket = Ticket()
+    c.inbox.put({"command": "stop"}, ticket)
     c.step()
+    assert c.state is State.STOPPING and not ticket.done
+    c.run(1200)
+    assert c.state is State.HOLDING
+    assert ticket.wait(0.0) == {"ok": True, "command": "stop", "state": "holding"}
     held = rec.record.q_ref[-1].copy()
     c.run(50)
-    assert c.state is State.HOLDING
     assert np.all(rec.record.q_ref[-50:] == held)
+    q = rec.record.q_ref[199:]  # from the last planned cycle on
+    acc = np.abs(np.diff(q, 2, axis=0)) / DT**2
+    limit = np.asarray(c.planner_cfg.max_acceleration)
+    assert np.all(acc.max(axis=0) <= 0.5 * limit * 1.01 + 1e-6), acc.max(axis=0)
+    assert np.abs(np.diff(q[-60:], axis=0)).max() == 0.0  # at rest
     assert [e.data["by"] for e in ev.events if e.kind == "goal_replaced"] == ["stop"]
     assert c.timing.misses == 0  # lockstep: no deadlines
 
@@ -629,7 +641,7 @@ def test_quiet_phase_puts_the_deadlines_where_no_interrupt_straddles_them() -> N
     source): 10 us bins, a 120 us window before the deadline. By hand: the windows holding no
     gap end at bins 13..49 (deadlines 140..500 us) and 62..99 (630..1000 us); the longer run's
     middle, bin 81, is the deadline at 820 us."""
-    from gimbal_rt.cycle.clock import quiet_phase
+    from gimbal_rt.cycle.phase import quiet_phase
 
     period = 1_000_000
     gaps = [k * period + off for k in range(50) for off in (3_000, 15_000, 500_000)]
@@ -664,7 +676,7 @@ def _sweep(guard: PhaseGuard | None, x_ns: int, drift_ns: int, cycles: int,
 
 def test_phase_guard_keeps_a_drifting_interrupt_off_the_deadlines() -> None:
     """The hypervisor's 1 kHz tick measured on this VM: ~7.5 us every period, drifting 25-30
-    us/s against the guest's clock (gimbal_rt.cycle.clock "Phase guard"). By hand, without a
+    us/s against the guest's clock (gimbal_rt.cycle.phase "Guard"). By hand, without a
     guard, it straddles 7,500 / 30 = 250 deadlines in a row at each crossing. With the guard:
     none as it drifts in (seen coming in the spin), at most the two that show it recurring as
     it drifts out (it comes from after the deadline, unseen), one hop a crossing; with the
@@ -749,7 +761,7 @@ def test_realtime_clock_keeps_its_deadlines_at_the_phase_it_chose() -> None:
 
 _RESERVE = """
 import json, os, threading
-from gimbal_rt.cycle.clock import reserve_cpu
+from gimbal_rt.cycle.cpu import reserve_cpu
 before = threading.Thread(target=threading.Event().wait, daemon=True)
 before.start()  # a thread that exists before the reservation (as the BLAS workers do)
 r = reserve_cpu("last")
@@ -774,7 +786,7 @@ def test_reserve_cpu_moves_every_thread_off_the_cycles_cpu_and_back() -> None:
     import subprocess
     import sys
 
-    from gimbal_rt.cycle.clock import reserve_cpu
+    from gimbal_rt.cycle.cpu import reserve_cpu
 
     allowed = sorted(os.sched_getaffinity(0))
     if len(allowed) < 2:
@@ -824,7 +836,7 @@ def test_helper_gate_raises_each_helper_thread_once_to_its_priority() -> None:
     from then on (read back with os.sched_getscheduler / sched_getparam: the kernel's word);
     the thread that made the gate, which never waited, keeps its policy; an out-of-range
     priority is refused."""
-    from gimbal_rt.cycle.clock import HelperGate
+    from gimbal_rt.cycle.gate import HelperGate
 
     with pytest.raises(ValueError, match=r"helper priority: expected 1..99, got 0"):
         HelperGate(RealtimeClock(0.01), lambda: 0, priority=0)
@@ -860,7 +872,7 @@ def test_helper_gate_raises_each_helper_thread_once_to_its_priority() -> None:
 def test_helper_gate_keeps_helper_work_out_of_the_cycles_wake_up() -> None:
     """A helper about to work: at once while the cycle's next wake-up is far, else after the
     wake-up and the cycle's work (sleep never returns early: the order is what is checked)."""
-    from gimbal_rt.cycle.clock import HelperGate
+    from gimbal_rt.cycle.gate import HelperGate
 
     clock = RealtimeClock(0.01, lock_memory=False, switch_interval=None, warn=lambda m: None)
     gate = HelperGate(clock, lambda: 0, need_s=300e-6, work_s=600e-6)

@@ -63,10 +63,13 @@ def test_dry_run_prints_every_step_and_changes_nothing(tmp_path: Path) -> None:
     # the default configuration, the zenoh configs and the units
     for dest in ("/etc/gimbal-rt/gimbal-rt.toml", "/etc/gimbal-rt/zenoh/service-local.json5",
                  "/etc/gimbal-rt/zenoh/service-remote.json5", "/etc/gimbal-rt/zenoh/router.json5",
+                 "/etc/gimbal-rt/zenoh/operator-site.json5",
                  "/etc/systemd/system/gimbal-rt.service",
                  "/etc/systemd/system/drive-emulator.service",
                  "/etc/systemd/system/gimbal-vcan.service", "/etc/tmpfiles.d/gimbal-rt.conf"):
         assert dest in out, dest
+    # no password ships: the site files are templates, and the script says how to fill them
+    assert "gimbal-rt zenoh-credentials' (deploy/README.md)" in out
     if Path("/run/systemd/system").is_dir():
         assert "would run: systemctl enable gimbal-vcan.service drive-emulator.service" in out
         assert "would run: systemctl enable gimbal-rt.service" in out

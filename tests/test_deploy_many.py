@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from helpers.netns import needs_msgpack, needs_unshare, run_driver_in_netns
+from helpers.netns import driver_result, needs_msgpack, needs_unshare
 from helpers.procs import Proc
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -154,10 +154,7 @@ def driver(out: Path) -> None:
 @needs_msgpack
 def test_two_services_behind_one_router(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
-    r, logs = run_driver_in_netns(__file__, out, timeout=120)
-    assert r.returncode == 0 and out.exists(), r.stderr + logs[-4000:]
-    res = json.loads(out.read_text())
-    why = json.dumps(res, indent=1)[:4000] + "\n" + logs[-3000:]
+    res, why = driver_result(__file__, out)
     assert res["ready"] == {"g1": True, "g2": True}, why
     code, stdout, _ = res["status_all"]
     assert code == 0, why

@@ -1,11 +1,13 @@
-"""Many gimbals on one key space: deploy/zenoh/router.json5 + service-site.json5, on loopback.
+"""Many gimbals on one key space: the router.json5 + service-site.json5 that
+`gimbal-rt zenoh-credentials` writes for a site of g1 and g2, on loopback.
 
-A python zenoh session opened in router mode from the shipped router.json5 (only its listen /
-connect endpoints and dictionary path replaced) joins two "service" sessions g1 and g2, each
-opened from the shipped service-site.json5 (client mode, its own id as user). An operator's
-put to gimbal/g2/goal reaches g2 only; one viewer sees the state of both and can query the
-status of every gimbal with one `gimbal/*/status` get; the router's access control keeps the
-viewer from commanding. The judge is zenoh's router, not code of this project.
+A python zenoh session opened in router mode from the generated router.json5 joins two
+"service" sessions g1 and g2, each opened from its generated service-site-<id>.json5 (client
+mode, its own id and random password). An operator's put to gimbal/g2/goal reaches g2 only;
+one viewer (a read-only user added to the generated dictionary by hand, as deploy/README.md
+says) sees the state of both and can query the status of every gimbal with one
+`gimbal/*/status` get; the router's access control keeps the viewer from commanding. The
+judge is zenoh's router, not code of this project.
 """
 
 from __future__ import annotations
@@ -19,37 +21,41 @@ from typing import Any
 import pytest
 import zenoh
 
+from gimbal_rt.cli import main
+
 from helpers.net import free_port, set_json
 
-ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
-USERS = {"operator": "op-pw-1", "viewer": "view-pw-2", "g1": "g1-pw-3", "g2": "g2-pw-4"}
 SETTLE = 0.5  # s for declarations to reach the router and back
 
 
 @pytest.fixture
 def site(tmp_path: Path) -> Iterator[dict[str, Any]]:
-    users = tmp_path / "users.txt"
-    users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    users = tmp_path / "users.txt"
+    assert main(["zenoh-credentials", "--gimbal", "g1", "--gimbal", "g2", "--router", endpoint,
+                 "--dictionary", str(users), "--out", str(tmp_path)]) == 0
+    with users.open("a") as f:
+        f.write("viewer:view-pw-2\n")
+    passwords = dict(line.split(":", 1) for line in users.read_text().splitlines())
     opened: list[zenoh.Session] = []
 
-    def site_client(user: str, fail_fast: bool = False) -> zenoh.Session:
-        cfg = zenoh.Config.from_file(str(ZENOH_DIR / "service-site.json5"))
-        set_json(cfg, "connect/endpoints", [endpoint])
+    def site_client(user: str, fail_fast: bool = False, password: str | None = None
+                    ) -> zenoh.Session:
+        name = f"service-site-{user}.json5" if user in ("g1", "g2") else "operator-site.json5"
+        cfg = zenoh.Config.from_file(str(tmp_path / name))
         if fail_fast:  # the shipped config retries for ever (the router may boot later)
             set_json(cfg, "connect/timeout_ms", 0)
             set_json(cfg, "connect/exit_on_failure", True)
-        set_json(cfg, "transport/auth/usrpwd", {"user": user, "password": USERS[user]})
+        set_json(cfg, "transport/auth/usrpwd",
+                 {"user": user, "password": password or passwords[user]})
         s = zenoh.open(cfg)
         opened.append(s)
         return s
 
     try:
-        rcfg = zenoh.Config.from_file(str(ZENOH_DIR / "router.json5"))
+        rcfg = zenoh.Config.from_file(str(tmp_path / "router.json5"))
         assert json.loads(rcfg.get_json("mode")) == "router"
-        set_json(rcfg, "listen/endpoints", [endpoint])
-        set_json(rcfg, "connect/endpoints", [])  # no other site in this test
-        set_json(rcfg, "transport/auth/usrpwd/dictionary_file", str(users))
+        assert json.loads(rcfg.get_json("listen/endpoints")) == [endpoint]
         opened.append(zenoh.open(rcfg))
 
         gimbals: dict[str, dict[str, Any]] = {}
@@ -108,10 +114,6 @@ def test_goal_reaches_only_its_gimbal_and_one_client_sees_all(site: dict[str, An
     assert sorted(s["id"] for s in states) == ["g1", "g2"]
 
 
-def test_router_refuses_unknown_users(site: dict[str, Any], tmp_path: Path) -> None:
-    USERS["mallory"] = "guess"
-    try:
-        with pytest.raises(zenoh.ZError):
-            site["client"]("mallory", fail_fast=True)
-    finally:
-        del USERS["mallory"]
+def test_router_refuses_unknown_users(site: dict[str, Any]) -> None:
+    with pytest.raises(zenoh.ZError):
+        site["client"]("mallory", fail_fast=True, password="guess")

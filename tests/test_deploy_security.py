@@ -123,7 +123,7 @@ def test_local_config_is_loopback_only() -> None:
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     for name in ("service-remote.json5", "service-mtls.json5", "service-site.json5",
-                 "router.json5"):
+                 "router.json5", "operator-site.json5"):
         cfg = zenoh.Config.from_file(str(ZENOH_DIR / name))
         assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False, name
 

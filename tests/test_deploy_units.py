@@ -108,3 +108,21 @@ def test_gimbal_rt_exposure_and_realtime_permitted(tmp_path: Path) -> None:
     assert settings["LogsDirectory"] == "gimbal-rt"
     assert settings["ExecStart"].startswith("/opt/gimbal-rt/.venv/bin/gimbal-rt run ")
 
+
+def test_gimbal_rt_stop_signals_the_main_process_only(tmp_path: Path) -> None:
+    """KillMode=mixed: systemd's SIGTERM reaches the service only, which ends its MCAP writer
+    after the last record (tests/test_log_survival.py); what is left then gets SIGKILL.
+    systemd-analyze verify takes the setting, and names a kill mode it cannot parse (the
+    control: the same unit with a bad value)."""
+    text = (DEPLOY / "gimbal-rt.service").read_text()
+    settings = dict(re.findall(r"^(\w+)=(.*)$", text, re.M))
+    assert settings["KillMode"] == "mixed" and settings["KillSignal"] == "SIGTERM"
+    assert "SendSIGKILL" not in settings, "what is left after TimeoutStopSec must be killed"
+    for other in UNITS:
+        _stage(tmp_path, other)
+    r = _analyze("verify", str(tmp_path / "units" / "gimbal-rt.service"))
+    assert r.returncode == 0 and "kill mode" not in r.stderr.lower(), r.stderr
+    bad = _stage(tmp_path / "bad", "gimbal-rt.service",
+                 text.replace("KillMode=mixed", "KillMode=main-only"))
+    r = _analyze("verify", str(bad))
+    assert "Failed to parse kill mode" in r.stderr, r.stderr

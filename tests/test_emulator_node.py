@@ -202,13 +202,22 @@ def test_torque_limit_in_per_mille() -> None:
 
 
 def test_rpdo_deadline_faults_when_enabled() -> None:
+    """0x1400:05 runs on the drive's own clock (``tick``), not on SYNCs: with no SYNC and no
+    RPDO at all (the master gone) the drive faults once 5 ms of its time have passed."""
     with Rig() as rig:
-        rig.write(1, 0x1400, 5, 5, "u16")  # 5 ms of SYNC time
+        rig.write(1, 0x1400, 5, 5, "u16")  # 5 ms
+        rig.write(1, 0x1006, 0, 0, "u32")  # no SYNC watchdog: only the deadline may fire
         rig.enable_cst(nodes=(1,))
-        rig.sync(5)
+        rig.rpdo1(1, 0x0F, 0)
+        rig.pump()
+        rig.emu.tick(50.0)  # the last RPDO seen at 50.0 s
+        rig.sync(20)  # SYNCs alone do not feed the deadline, nor does their count fire it
+        rig.emu.tick(50.0049)
         assert rig.emu.nodes[1].state is State.OPERATION_ENABLED
-        rig.sync()
+        emcy = rig.emu.nodes[1].emcy_sent
+        rig.emu.tick(50.0052)
         assert rig.emu.nodes[1].fault_code == Emcy.RPDO_TIMEOUT
+        assert rig.emu.nodes[1].emcy_sent == emcy + 1
 
 
 def test_sync_loss_after_1_5_periods() -> None:

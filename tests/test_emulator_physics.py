@@ -19,6 +19,8 @@ def test_constant_torque_by_rpdo_matches_the_model_bit_for_bit() -> None:
     cfg = EmulatorConfig(q0=q0, qd0=qd0, seed=11)
     permille = (120, -80, 15)
     with Rig(cfg) as rig:
+        for node in (1, 2, 3):  # the holding brake off (0 N m): the walk's SYNCs run free
+            rig.write(node, 0x2050, 1, 0, "u32")
         rig.enable_cst(torque=0)  # three SYNCs, no torque yet
         ref = Plant(q0=q0, qd0=qd0, dt=1e-3)
         sensors = GimbalSensors(SensorConfig(), seed=11, q0=q0, qd0=qd0)

@@ -61,6 +61,8 @@ def test_scaling_comes_from_the_drives_not_from_constants() -> None:
 
 def test_cycles_in_lockstep_move_the_gimbal_as_the_model_says() -> None:
     master, emu, _ = _lockstep("fb-cycle", EmulatorConfig(q0=(0.1, 0.4, -0.2)))
+    for node in emu.nodes.values():  # the holding brake off (0 N m): the walk's SYNCs run free
+        node.v[node.S_BRAKE_T] = 0
     master.start()
     ref = Plant(q0=(0.1, 0.4, -0.2))
     for _ in range(emu.plant.k):  # the start-up cycles ran with zero torque
@@ -88,8 +90,9 @@ def test_fault_is_reported_and_the_walk_recovers() -> None:
         master.send_torques([0.0] * 3)
         master.sync()
     assert [(f.node, f.code) for f in master.faults] == [(2, 0x8400)]
-    # link 2 hangs under gravity: the fault reaction brakes it for up to 0x2020:5 = 500 ms
-    assert master.state(2) is State.FAULT_REACTION_ACTIVE
+    # link 2 hangs under gravity: the fault reaction's PI velocity loop stops it (at most
+    # 0x2020:5 = 500 ms), then the holding brake takes it
+    assert master.state(2) in (State.FAULT_REACTION_ACTIVE, State.FAULT)
     for _ in range(600):
         master.send_torques([0.0] * 3)
         master.sync()

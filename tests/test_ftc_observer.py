@@ -112,3 +112,38 @@ def test_scheduled_input_gain_keeps_the_model_consistent(gains: Gains) -> None:
     for _ in range(5000):
         ax.step(ax.q_hat, ax.qd_hat, 0.2, 1.1)
     assert ax.qd_hat == pytest.approx(0.2 / d, rel=1e-6)
+
+
+def test_disturbance_observer_learns_a_torque_the_model_lacks(gains: Gains) -> None:
+    """ftc.observer = "disturbance": a plant that is the model plus a constant 0.2 N m (the
+    kind of error a wrong gravity or friction makes at rest) is tracked, and the torque is
+    learnt; while holding (a sensor suspect) the learnt torque stays frozen."""
+    from gimbal_rt.ftc.observer import DisturbanceObserver
+
+    link = gains.observer.link(1)
+    lp = link.l_position
+    obs = DisturbanceObserver(link, (15.0, 20.0, 25.0), (float(lp[0]), float(lp[1])), DT)
+    assert np.sort(obs.track_poles.real) == pytest.approx([-25.0, -20.0, -15.0], rel=1e-6)
+    a, b = np.asarray(link.a, dtype=float), float(link.b)
+    tau_true = 0.2
+    # The true plant over one cycle with the torque held (matrix exponential of [[A, B], 0]).
+    big = np.zeros((3, 3))
+    big[:2, :2] = a
+    big[1, 2] = b
+    e = scipy.linalg.expm(big * DT)
+    x = np.array([0.1, 0.0])
+    obs.reset(0.1, 0.0)
+    y_prev = x[0]
+    for k in range(2000):
+        u = 0.05 * np.sin(2.0 * np.pi * k * DT)
+        x = e[:2, :2] @ x + e[:2, 2] * (u + tau_true)
+        obs.step(u, 0.0, 0.0, y_prev, float(x[0]))
+        y_prev = float(x[0])
+    assert obs.tau == pytest.approx(tau_true, abs=1e-4)
+    assert abs(obs.q - x[0]) < 1e-6
+    obs.tracking = False
+    for _ in range(100):
+        x = e[:2, :2] @ x + e[:2, 2] * (0.1 + tau_true)
+        obs.step(0.1, 0.0, 0.0, y_prev, float(x[0]) + 0.3)  # the sensor jumped by 0.3 rad
+        y_prev = float(x[0]) + 0.3
+    assert obs.tau == pytest.approx(tau_true, abs=1e-4)

@@ -60,7 +60,12 @@ def test_sigkill_then_recover_keeps_all_but_at_most_the_last_second(
                 assert time.monotonic() < deadline, "writer too slow"
                 time.sleep(0.05)
             k_kill = struct.unpack("<q", mm[:8])[0]
-            os.killpg(proc.pid, signal.SIGKILL)  # the loop and its writer process, as systemd
+            # its writer process too, as systemd's final SIGKILL to the unit's cgroup (the
+            # writer has a session of its own: a signal to the loop's group misses it)
+            for task in Path(f"/proc/{proc.pid}/task").iterdir():
+                for c in (task / "children").read_text().split():
+                    os.kill(int(c), signal.SIGKILL)
+            os.killpg(proc.pid, signal.SIGKILL)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

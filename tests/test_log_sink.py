@@ -269,3 +269,127 @@ def test_realtime_run_logs_the_lockstep_payloads(tmp_path: Path,
     from gimbal_rt.log.replay import replay
 
     assert replay(rt, verify=True).cycles == len(b)  # and it replays bit for bit
+
+
+# ---------------------------------------------------------------- what the log survives
+
+
+def _deep(n: int) -> Any:
+    """A list nested ``n`` deep (deeper than pickle and json go: RecursionError)."""
+    x: Any = "leaf"
+    for _ in range(n):
+        x = [x]
+    return x
+
+
+@pytest.mark.parametrize("mode", ["process", "thread"])
+def test_an_event_that_cannot_be_logged_becomes_a_placeholder_and_the_log_goes_on(
+        tmp_path: Path, mode: str) -> None:
+    sink = McapSink(tmp_path / "u.mcap", mode=mode, lossless=True)
+    rows = _rows(2000)
+    bad = {100: {"id": _deep(5000), "error": "x", "field": "id", "request": None},
+           200: {"id": "f", "error": "y", "field": "id", "request": {"f": lambda: 0}}}
+    for k, row in enumerate(rows):
+        sink.on_cycle(row)
+        if k in (100, 200, 300):  # too deep for pickle and json; not picklable; fine
+            data = bad.get(k, {"id": "ok", "error": "z", "field": "id", "request": None})
+            sink.on_event(SimpleNamespace(k=k, t=k * 1e-3, kind="goal_refused", data=data))
+        sink.idle()
+    sink.close()
+    msgs = _messages(tmp_path / "u.mcap")
+    assert [json.loads(d)["cycle"] for _, d in msgs["/gimbal/cycle"]] == list(range(2000))
+    goals = {e["cycle"]: e for e in (json.loads(d) for _, d in msgs["/gimbal/goal"])}
+    assert sorted(goals) == [100, 200, 300]
+    # in a thread the writer gets the objects themselves: a function is logged as its text
+    placeholders = (100, 200) if mode == "process" else (100,)
+    for k in placeholders:
+        assert goals[k]["kind"] == "goal_refused" and set(goals[k]["data"]) == {"unlogged"}
+    assert "RecursionError" in goals[100]["data"]["unlogged"]
+    assert goals[300]["data"]["id"] == "ok"
+    stats = sink.stats
+    assert stats is not None  # the forwarder's count, or the writer's
+    assert sink.unlogged + stats["unlogged"] == len(placeholders)
+
+
+class _Held:
+    """A gate (McapSink.gate) that holds the forwarder until released."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def wait(self, n: int) -> None:
+        self.entered.set()
+        self.release.wait(30)
+
+
+def test_the_event_queue_is_bounded_and_its_drops_counted_and_logged(tmp_path: Path) -> None:
+    from gimbal_rt.log.sink import EVENT_QUEUE
+
+    sink = McapSink(tmp_path / "q.mcap", lossless=True)
+    held = _Held()
+    sink.gate = held
+    rows = _rows(10)
+    ev = SimpleNamespace(k=0, t=0.0, kind="state", data={"from": "a", "to": "b", "cause": None})
+    sink.on_cycle(rows[0])
+    sink.on_event(ev)
+    sink.idle()
+    assert held.entered.wait(10)  # the forwarder holds that one event, waiting
+    extra = 500
+    for _ in range(EVENT_QUEUE + extra):
+        sink.on_event(ev)
+    sink.idle()
+    assert sink.events_dropped == extra
+    held.release.set()
+    for row in rows[1:]:
+        sink.on_cycle(row)
+    sink.close()
+    msgs = _messages(tmp_path / "q.mcap")
+    evs = [json.loads(d) for _, d in msgs["/gimbal/events"]]
+    states = [e for e in evs if e["kind"] == "state"]
+    drops = [e["data"] for e in evs if e["kind"] == "log_dropped"]
+    assert len(states) == 1 + EVENT_QUEUE
+    assert drops == [{"n": extra, "total": extra, "queue": "events"}]
+    assert len(msgs["/gimbal/cycle"]) == 10
+
+
+def test_a_writer_that_dies_is_a_failure_at_once_and_the_cycle_only_counts(
+        tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    sink = McapSink(tmp_path / "k.mcap")
+    told: list[tuple[float, dict[str, Any]]] = []
+    sink.on_failure(lambda h: told.append((time.monotonic(), h)))
+    rows = _rows(300)
+    for row in rows[:100]:
+        sink.on_cycle(row)
+    assert sink.health()["state"] == "ok"
+    pid = sink._proc.pid
+    os.kill(pid, signal.SIGTERM)  # ignored: the service ends the writer, not a signal
+    os.kill(pid, signal.SIGINT)
+    time.sleep(0.3)
+    assert sink._proc.poll() is None and sink.health()["state"] == "ok"
+    assert os.getsid(pid) == pid != os.getsid(0)  # a session of its own
+    os.kill(pid, signal.SIGKILL)
+    t_kill = time.monotonic()
+    end = t_kill + 5
+    while not told and time.monotonic() < end:
+        time.sleep(0.005)
+    assert len(told) == 1, "no failure reported"
+    assert told[0][0] - t_kill < 1.0  # the issue's bound
+    h = told[0][1]
+    assert h["state"] == "failed" and "exit code -9" in h["error"], h
+    for row in rows[100:]:
+        sink.on_cycle(row)  # the cycle goes on, counted
+    h = sink.health()
+    assert h["state"] == "failed" and h["dropped"] >= 200, h
+    late: list[dict[str, Any]] = []
+    sink.on_failure(late.append)  # a callback set after the failure hears of it at once
+    assert len(late) == 1 and late[0]["state"] == "failed"
+    with pytest.raises(OSError, match="log writer failed"):
+        sink.close()
+    assert len(told) == 1

@@ -6,6 +6,7 @@ it is one line on stderr, exit code 2."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -81,11 +82,19 @@ def test_external_drives_give_the_embedded_summary(tmp_path: Path) -> None:
     b = json.loads((tmp_path / "ext.json").read_text())
     assert a["bus"] == b["bus"] == "fieldbus"
     assert a["fieldbus"]["missed_tpdo"] == b["fieldbus"]["missed_tpdo"] == 0  # any fieldbus
-    same = {k: v for k, v in a.items() if k not in WALL}
-    assert same == {k: v for k, v in b.items() if k not in WALL}
+    # the plant is the drives' own: unknown to a master on an external bus, so the external
+    # summary has none; the emulator names it, and it is the one the embedded run simulated
+    assert b["plant_hash"] is None and f"plant {a['plant_hash']}" in emu_out, emu_out
+    same = {k: v for k, v in a.items() if k not in WALL | {"plant_hash"}}
+    assert same == {k: v for k, v in b.items() if k not in WALL | {"plant_hash"}}
     assert a["goals"] and a["pointing_error_deg"]["rms"] > 0  # a run worth comparing
-    # the drive process advanced one period per SYNC: the scenario's cycles after the restart
-    assert "1501 SYNCs" in emu_out and "0 internal errors" in emu_out, emu_out
+    # the drive process advanced one period per SYNC: the scenario's cycles after the restart,
+    # then the shut-down's quick-stop ramp (at most SHUTDOWN_RAMP_S of SYNCs) and its last one
+    from gimbal_rt.fieldbus.master import SHUTDOWN_RAMP_S
+
+    syncs = int(re.search(r"(\d+) SYNCs", emu_out)[1])  # type: ignore[index]
+    assert 1501 <= syncs <= 1502 + SHUTDOWN_RAMP_S / 0.8e-3, emu_out
+    assert "0 internal errors" in emu_out, emu_out
     assert "TPDO3 x3" in sim_out  # the emulated drives' truth channel was mapped
 
 

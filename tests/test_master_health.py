@@ -23,9 +23,11 @@ from helpers.bus import virtual_bus
 pytestmark = pytest.mark.usefixtures("close_virtual_buses")
 
 
-def _rig(channel: str, cfg: EmulatorConfig | None = None, mcfg: MasterConfig | None = None
-         ) -> tuple[Cia402Master, DriveEmulator]:
+def _rig(channel: str, cfg: EmulatorConfig | None = None, mcfg: MasterConfig | None = None,
+         brake: bool = True) -> tuple[Cia402Master, DriveEmulator]:
     emu = DriveEmulator(virtual_bus(channel), cfg)
+    for node in emu.nodes.values():  # brake False: holding torque 0, the walk runs free
+        node.v[node.S_BRAKE_T] = node.v[node.S_BRAKE_T] if brake else 0
 
     def pump() -> None:
         emu.poll()
@@ -125,7 +127,8 @@ def test_emcy_is_the_cause_and_quick_stop_walks_every_axis_to_disabled() -> None
     assert emu.nodes[1].state is State.FAULT
     _cycle(master, 20)  # TPDO2 on change, at most every 10 ms
     assert master.drive_states() == ("FAULT", "SWITCH ON DISABLED", "SWITCH ON DISABLED")
-    assert emu.torques == (0.0, 0.0, 0.0)
+    # no motor torque (0x6077); what the plant gets is the holding brakes' (0x60FE:01 bit 0)
+    assert all(n.v[n.S_TQA] == 0 and n.v[n.S_OUTPUTS] & 1 for n in emu.nodes.values())
 
 
 def test_enable_reconfigures_a_drive_that_booted_again() -> None:
@@ -133,7 +136,10 @@ def test_enable_reconfigures_a_drive_that_booted_again() -> None:
     _cycle(master, 5)
     emu.nodes[2].on_nmt(0x81)  # node 2 resets (power glitch): boot-up, defaults, pre-operational
     _cycle(master)
+    assert master.health() is None  # judged by the next SYNCs: does it fall silent?
+    _cycle(master)
     assert master.health() == "node 2: boot-up seen (the drive restarted)"
+    assert master.spoofed_boot == [0, 0, 0]
     master.quick_stop()
     _cycle(master, 300)
     assert emu.nodes[2].nmt == NmtState.PRE_OPERATIONAL
@@ -188,7 +194,7 @@ def test_frame_tap_sees_every_frame() -> None:
 def test_drives_follow_the_masters_cycle_period() -> None:
     # the drives boot with a 1 ms period; the master runs at 4 ms and writes it to 0x1006
     master, emu = _rig("h-period", EmulatorConfig(q0=(0.1, 0.4, -0.2)),
-                       MasterConfig(cycle=4e-3))
+                       MasterConfig(cycle=4e-3), brake=False)
     assert emu.period == 4e-3 and emu.plant.dt == 4e-3
     assert all(n.store.get(0x1006) == 4000 and n.cascade.dt == 4e-3 for n in emu.nodes.values())
     ref = Plant(q0=(0.1, 0.4, -0.2), dt=4e-3)  # 4 RK4 steps of 1 ms per period

@@ -154,8 +154,8 @@ def test_failure_during_the_walk_leaves_every_drive_disabled() -> None:
                           report=None)
     with pytest.raises(MasterError) as exc:
         master.start()
-    assert str(exc.value).startswith(
-        "node 2, enable, 0x6041:00 Statusword: FAULT REACTION ACTIVE (0x")
+    # at rest (the holding brake held it through the walk) the fault reaction ends at once
+    assert str(exc.value).startswith("node 2, enable, 0x6041:00 Statusword: FAULT (0x")
     assert str(exc.value).endswith("not OPERATION ENABLED after 0.2 s")
     assert _all_disabled([emu])
 

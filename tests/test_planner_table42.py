@@ -33,16 +33,18 @@ def _toml(name: str) -> dict[str, Any]:
 
 @pytest.mark.slow
 def test_default_reaches_every_waypoint_within_a_twentieth_of_a_degree() -> None:
+    """The product's default (robust gains, docs/gains.md "The robust default") on the nominal
+    plant; the thesis' gains gave 0.0131 deg RMS, 0.0443 max, 0.0293 at the worst arrival."""
     s = _run("table-4-2.toml")
     goals = s["goals"]
     assert len(goals) == 4 and all(g["accepted"] for g in goals)
-    # Bounds at about 2x the measured figures (deterministic run, no noise to allow for).
-    # Measured: 0.0293 deg at arrival (worst goal, the first; the others <= 0.0006 deg).
-    assert all(g["error_deg_at_arrive"] <= 0.06 for g in goals), goals
-    assert s["pointing_error_deg"]["rms"] < 0.026  # measured 0.0131 deg
-    assert s["pointing_error_deg"]["max"] < 0.09  # measured 0.0443 deg
-    # measured 0.949 N m (link 2): far below the 8.3 N m saturation
-    assert max(a["max_abs_torque_nm"] for a in s["axes"]) < 1.9
+    # Bounds at about 2x the measured figures (seeded sensor noise, same every run).
+    # Measured: 0.00022 deg at arrival (worst goal, the first; the others <= 0.0002 deg).
+    assert all(g["error_deg_at_arrive"] <= 0.0005 for g in goals), goals
+    assert s["pointing_error_deg"]["rms"] < 0.0008  # measured 0.00038 deg
+    assert s["pointing_error_deg"]["max"] < 0.015  # measured 0.0073 deg
+    # measured 1.41 N m (link 2): far below the 8.3 N m saturation
+    assert max(a["max_abs_torque_nm"] for a in s["axes"]) < 2.8
 
 
 @pytest.mark.slow

@@ -190,3 +190,70 @@ def test_run_refuses_a_cpu_it_may_not_use_in_one_line_before_opening_anything(
     assert r.stderr.strip() == (f"gimbal-rt run: error: realtime.cpu 1023: not one of the CPUs "
                                 f"this process may use ({allowed})"), r.stderr
     assert r.stdout == "", r.stdout
+
+
+# ---- [zenoh] config_file precedence (docs/design.md "Service config") ----------------------
+
+def _zenoh(cfg: ServiceConfig) -> dict[str, object]:
+    """What the session would be opened with: zenoh's own view of the built configuration."""
+    import json
+
+    from gimbal_rt.service.zenoh_io import zenoh_config
+
+    z = zenoh_config(cfg.zenoh)
+    return {k: json.loads(z.get_json(k)) for k in (
+        "mode", "listen/endpoints", "connect/endpoints", "scouting/multicast/enabled",
+        "transport/link/rx/max_message_size")}
+
+
+FILE = """{ mode: "peer", listen: { endpoints: ["tcp/0.0.0.0:7601"] },
+  connect: { endpoints: ["tcp/192.0.2.7:7447"] }, scouting: { multicast: { enabled: false } },
+  transport: { link: { rx: { max_message_size: 4096 } } } }"""
+
+
+def test_config_file_keys_stand_unless_the_toml_sets_them(tmp_path: Path) -> None:
+    (tmp_path / "z.json5").write_text(FILE)
+    # the TOML names only the file: the file's listen, connect, mode and receive limit
+    cfg = _load(tmp_path, '[zenoh]\nconfig_file = "z.json5"\n')
+    assert cfg.zenoh.listen is None and cfg.zenoh.connect is None and cfg.zenoh.mode is None
+    assert _zenoh(cfg) == {"mode": "peer", "listen/endpoints": ["tcp/0.0.0.0:7601"],
+                           "connect/endpoints": ["tcp/192.0.2.7:7447"],
+                           "scouting/multicast/enabled": False,
+                           "transport/link/rx/max_message_size": 4096}
+    # a key written in the TOML wins over the file's
+    cfg = _load(tmp_path, '[zenoh]\nconfig_file = "z.json5"\nlisten = ["tcp/127.0.0.1:7602"]\n'
+                          'scouting = false\n')
+    got = _zenoh(cfg)
+    assert got["listen/endpoints"] == ["tcp/127.0.0.1:7602"]
+    assert got["connect/endpoints"] == ["tcp/192.0.2.7:7447"]  # still the file's
+
+
+def test_without_a_file_the_built_in_defaults(tmp_path: Path) -> None:
+    assert _zenoh(_load(tmp_path, "")) == {
+        "mode": "peer", "listen/endpoints": ["tcp/127.0.0.1:7447"], "connect/endpoints": [],
+        "scouting/multicast/enabled": False,
+        "transport/link/rx/max_message_size": 1 << 20}  # 1 MiB, zenoh's own is 1 GiB
+
+
+def test_a_file_that_leaves_listen_and_scouting_out_gets_ours_not_zenohs(
+        tmp_path: Path) -> None:
+    """zenoh's own defaults would listen on every interface (tcp/[::]:0) and scout by multicast:
+    a file that says nothing about them gets the built-in loopback and no scouting."""
+    (tmp_path / "auth.json5").write_text('{ transport: { auth: { usrpwd: { user: "u", '
+                                         'password: "p" } } } }')
+    got = _zenoh(_load(tmp_path, '[zenoh]\nconfig_file = "auth.json5"\n'))
+    assert got["listen/endpoints"] == ["tcp/127.0.0.1:7447"]
+    assert got["scouting/multicast/enabled"] is False
+    assert got["connect/endpoints"] == []
+
+
+def test_client_mode_takes_the_files_connect_or_is_refused(tmp_path: Path) -> None:
+    from gimbal_rt.service.zenoh_io import ZenohError, zenoh_config
+
+    (tmp_path / "z.json5").write_text(FILE)
+    got = _zenoh(_load(tmp_path, '[zenoh]\nconfig_file = "z.json5"\nmode = "client"\n'))
+    assert got["mode"] == "client" and got["connect/endpoints"] == ["tcp/192.0.2.7:7447"]
+    (tmp_path / "empty.json5").write_text("{}")
+    cfg = _load(tmp_path, '[zenoh]\nconfig_file = "empty.json5"\nmode = "client"\n')
+    with pytest.raises(ZenohError, match="mode client needs connect/endpoints"):
+        zenoh_config(cfg.zenoh)

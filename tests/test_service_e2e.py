@@ -28,13 +28,17 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 from typing import Any
 
 from helpers.net import query, zenoh_client
-from helpers.netns import needs_msgpack, needs_unshare, run_driver_in_netns
+from helpers.netns import (
+    driver_result,
+    needs_msgpack,
+    needs_unshare,
+    relaxed_service_toml,
+)
 from helpers.procs import Proc
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -116,28 +120,7 @@ def driver(out: Path) -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cfg = work / "svc.toml"
-    cfg.write_text(textwrap.dedent(f"""
-        id = "e2e"
-        [bus]
-        interface = "udp_multicast"
-        [zenoh]
-        listen = ["tcp/127.0.0.1:{port}"]
-        [log]
-        directory = "{work / 'logs'}"
-        [realtime]
-        priority = 80
-        cpu = "last"
-        # The drives' SYNC watchdog (1.5 periods) and the 3-in-a-row limits are for a real-time
-        # host. In a user namespace on a shared 2-core VM, without SCHED_FIFO, the loop and the
-        # emulator stall for milliseconds now and then (and a loaded VM may not hold 1 kHz at
-        # all), which would stop the gimbal at random: here only the emulator's death may stop
-        # it (50 TPDO1 missing in a row: 50 ms); overruns are counted, never a stop.
-        [health]
-        missed_tpdo = 50
-        overruns = 0
-        [fieldbus]
-        sync_watchdog = false
-    """))
+    cfg.write_text(relaxed_service_toml("e2e", port, work / "logs"))
     py = sys.executable
     emu_args = [py, "-m", "drive_emulator.cli", "-i", "udp_multicast"]
     res: dict[str, Any] = {"steps": []}
@@ -254,10 +237,7 @@ def driver(out: Path) -> None:
 @needs_msgpack
 def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
-    r, logs = run_driver_in_netns(__file__, out, timeout=120)
-    assert r.returncode == 0 and out.exists(), r.stderr + logs
-    res = json.loads(out.read_text())
-    why = json.dumps(res, indent=1)[:6000] + "\n" + logs[-4000:]
+    res, why = driver_result(__file__, out, keep=6000)
     assert res["emulator_up"]["ok"] and res["ready"]["ok"], why
     assert res["state_flows"]["ok"], why
     # realtime.cpu "last": the cycle's thread alone on the highest CPU this process may use,

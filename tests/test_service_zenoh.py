@@ -158,8 +158,11 @@ def test_command_queries_get_the_cycles_answer(rig: Rig) -> None:
     assert reply == {"ok": True, "id": "g-7", "t_arrive": 4.5}
     (reply,) = rig.query("command", {"command": "fault_reset"})
     assert reply == {"ok": True, "command": "fault_reset"}
+    # a NaN literal is refused by the zenoh side's parser (payload limits), naming the field,
+    # before the cycle sees it
     (reply,) = rig.query("command", b'{"target": [NaN, 1, 0], "arrive": 1}')
-    assert reply["ok"] is False and reply["error"].startswith("target[0]")
+    assert reply["ok"] is False and reply["error"].startswith("target: NaN"), reply
+    assert reply["field"] == "target" and rig.cycle.seen[-1] == {"command": "fault_reset"}
 
 
 @pytest.mark.parametrize("payload, words", [
@@ -187,7 +190,11 @@ def test_no_answer_from_the_cycle_is_an_error_reply() -> None:
 
 def test_status_answers(rig: Rig) -> None:
     (reply,) = rig.query("status")
-    assert reply == {"ok": True, "gimbal": "t1", "state": "holding", "goal_queue": 0}
+    # the zenoh side's own counters ride along (payload refusals, input errors)
+    zc = {"goal_puts": 0, "goal_puts_refused": 0, "commands_refused": 0, "input_errors": 0,
+          "events_dropped": 0}
+    assert reply == {"ok": True, "gimbal": "t1", "state": "holding", "goal_queue": 0,
+                     "zenoh": zc}
 
 
 def _row(k: int) -> tuple[float, ...]:

@@ -3,7 +3,8 @@ CSP (0x6060 = 8), sends the planner's positions (0x607A) every SYNC, and each dr
 cascade (drive_emulator.cascade, factory gains in 0x2010) closes the loop; busless, the same
 cascade code runs in gimbal_rt.sim.hardware.ModelHardware. Guards the comparison on thesis
 Table 4.2's path (scenarios/table-4-2-drive-pid.toml against table-4-2.toml, LPV +
-feed-forward: 0.0136 / 0.0515 deg RMS / max over the embedded bus)."""
+feed-forward on its robust gains: 0.00038 / 0.0073 deg RMS / max over the embedded bus; with
+the thesis gains 0.0136 / 0.0515)."""
 
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ def test_drive_pid_over_the_embedded_bus_runs_the_drives_in_csp() -> None:
     assert s["bus"] == "fieldbus" and s["fieldbus"]["missed_tpdo"] == 0
     pe = s["pointing_error_deg"]
     # measured 0.0422 deg RMS, 0.4754 deg max (LPV + feed-forward on the same path and bus:
-    # 0.0136 / 0.0515): within 2x, and not the LPV's figures (at least half the measured)
+    # 0.00038 / 0.0073): within 2x, and not the LPV's figures (at least half the measured)
     assert 0.021 <= pe["rms"] <= 0.085
     assert 0.24 <= pe["max"] <= 0.95
     # max torque the drives reported (TPDO2), measured 0.689 / 0.988 / 0.008 N m

@@ -83,7 +83,9 @@ def _ftc_updates(runner: Any) -> list[tuple[int, int]]:
 def test_ftc_over_the_bus_knows_the_torque_quantum(monkeypatch: pytest.MonkeyPatch) -> None:
     """The drives apply whole per-mille torque steps (8.3 mN m); the controller rounds to them
     so that its observers are told the torque really applied. Told the float behind it, the
-    FTC raises false alarms on link 2 on the fault-free Table 4.2 path."""
+    FTC raises false alarms on link 2 on the fault-free Table 4.2 path. The kinematic gate and
+    the loop on the sensor (docs/ftc.md) are turned off: they would hide those alarms, and what
+    is tested here is the torque the observers are told."""
     import tomllib
 
     from gimbal_rt.sim.hardware import embedded_hardware
@@ -91,6 +93,7 @@ def test_ftc_over_the_bus_knows_the_torque_quantum(monkeypatch: pytest.MonkeyPat
 
     doc = tomllib.loads((SCENARIOS / "table-4-2-ftc.toml").read_text())
     doc["duration"] = 22.0
+    doc["ftc"] = {**doc.get("ftc", {}), "kinematic_gate": 0.0, "loop_on_sensor": False}
     sc = scenario_from_dict(doc)
     updates = {}
     for aware in (True, False):

@@ -129,19 +129,44 @@ class LpvIpd:
         return (r[2] * g + r[5] * h, r[3] * g + r[6] * h, r[4] * g + r[7] * h)
 
     def reset(self, q0: Sequence[float], qd0: Sequence[float] = (0.0, 0.0, 0.0),
-              u0: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
-        """Start at state (q0, qd0) with the integrators set so the first torque is ``u0``."""
+              u0: Sequence[float] = (0.0, 0.0, 0.0), w: float = 0.0) -> None:
+        """Start at state (q0, qd0) with the integrators set so the first torque is ``u0``;
+        ``w``: the reference weighting of that first :meth:`step` (its reference at q0, rest):
+        1 for trajectory tracking, whose P term then starts at zero."""
         q1, q2, q3 = (float(x) for x in q0)
         v1, v2, v3 = (float(x) for x in qd0)
+        q1, q2p, q3 = q1 - w * q1, q2 - w * q2, q3 - w * q3  # the P terms' q - w r
         self.region = -1 if q2 < 0.0 else 1
         self._k2 = k2 = self.k2_gains(q2, self.region)
         k1, k3 = self._k1, self._k3
         self.xi1 = (float(u0[0]) - k1[0] * q1 - k1[1] * v1) / k1[2]
-        self.xi2 = (float(u0[1]) - k2[0] * q2 - k2[1] * v2) / k2[2]
+        self.xi2 = (float(u0[1]) - k2[0] * q2p - k2[1] * v2) / k2[2]
         self.xi3 = (float(u0[2]) - k3[0] * q3 - k3[1] * v3) / k3[2]
         self.tau[:] = 0.0
         self.saturated = [False, False, False]
         self.switches = 0
+
+    def _limit(self, i: int, u: float, e: float, ki: float, xi: float) -> float:
+        """Axis ``i``'s torque ``u`` limited to its +-limit into ``tau[i]`` (``saturated[i]``
+        says whether it was); returns the integrator ``xi`` after this cycle's step ``e * dt``,
+        by conditional integration: while saturated, only a step that brings the torque
+        (``ki * xi`` is its integral part) back inside the limit is taken."""
+        m = self._lim[i]
+        if u > m:
+            self.saturated[i] = True
+            if not (self._aw and ki * e > 0.0):
+                xi += e * self._dt
+            u = m
+        elif u < -m:
+            self.saturated[i] = True
+            if not (self._aw and ki * e < 0.0):
+                xi += e * self._dt
+            u = -m
+        else:
+            self.saturated[i] = False
+            xi += e * self._dt
+        self.tau[i] = u
+        return xi
 
     def step(self, q1: float, q2: float, q3: float, v1: float, v2: float, v3: float,
              r1: float, r2: float, r3: float, f1: float = 0.0, f2: float = 0.0,
@@ -158,12 +183,6 @@ class LpvIpd:
         Link 2 is scheduled on the q2 given here (the measurement, or the fault-free estimate
         when FTC closes the loop). Returns ``self.tau`` (N m), saturated to the limits.
         """
-        lim = self._lim
-        dt = self._dt
-        aw = self._aw
-        sat = self.saturated
-        tau = self.tau
-
         # Link 1: robust K (Eq 3.15-3.17).
         k = self._k1
         xi = self.xi1
@@ -171,22 +190,7 @@ class LpvIpd:
         p = q1 - w * r1
         d = v1 - rv1
         u = k[0] * p + k[1] * d + k[2] * xi + f1
-        m = lim[0]
-        if u > m:
-            sat[0] = True
-            if not (aw and k[2] * e > 0.0):
-                xi += e * dt
-            u = m
-        elif u < -m:
-            sat[0] = True
-            if not (aw and k[2] * e < 0.0):
-                xi += e * dt
-            u = -m
-        else:
-            sat[0] = False
-            xi += e * dt
-        self.xi1 = xi
-        tau[0] = u
+        self.xi1 = self._limit(0, u, e, k[2], xi)
 
         # Link 2: hybrid LPV (Eq 3.18-3.24), region by sign(q2) with hysteresis.
         region = self.region
@@ -210,22 +214,7 @@ class LpvIpd:
         self._k2 = k
         u = k[0] * p + k[1] * d + k[2] * xi + f2
         e = q2 - r2
-        m = lim[1]
-        if u > m:
-            sat[1] = True
-            if not (aw and k[2] * e > 0.0):
-                xi += e * dt
-            u = m
-        elif u < -m:
-            sat[1] = True
-            if not (aw and k[2] * e < 0.0):
-                xi += e * dt
-            u = -m
-        else:
-            sat[1] = False
-            xi += e * dt
-        self.xi2 = xi
-        tau[1] = u
+        self.xi2 = self._limit(1, u, e, k[2], xi)
 
         # Link 3: LTI (Eq 3.25-3.27).
         k = self._k3
@@ -234,20 +223,5 @@ class LpvIpd:
         p = q3 - w * r3
         d = v3 - rv3
         u = k[0] * p + k[1] * d + k[2] * xi + f3
-        m = lim[2]
-        if u > m:
-            sat[2] = True
-            if not (aw and k[2] * e > 0.0):
-                xi += e * dt
-            u = m
-        elif u < -m:
-            sat[2] = True
-            if not (aw and k[2] * e < 0.0):
-                xi += e * dt
-            u = -m
-        else:
-            sat[2] = False
-            xi += e * dt
-        self.xi3 = xi
-        tau[2] = u
-        return tau
+        self.xi3 = self._limit(2, u, e, k[2], xi)
+        return self.tau

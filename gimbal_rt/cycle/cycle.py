@@ -8,8 +8,9 @@ Owns :class:`Cycle`: per cycle k, on the clock it is handed,
    validated by the planner's own rules and answered through its Ticket, with an event; at
    most ``inbox.per_cycle`` requests and ONE goal per cycle (the planner's submit is the
    expensive part: the cycle's cost is bounded whatever arrives; gimbal_rt.cycle.inbox);
-   payloads of an attached source (the service's zenoh ``goal`` ring) are pulled first, a few
-   per cycle, and parsed on this thread (a malformed one: ``goal_refused``); what the inbox
+   the service hands parsed requests only (its "zenoh-goals" thread parses off this one); an
+   attached source is pulled first, a few per cycle; a malformed payload: ``goal_refused``
+   with the field or limit the parser named (else ``payload``); what the inbox
    coalesced or dropped is reported once per second at most (events ``goals_coalesced``,
    ``goal_dropped``) and in ``status()["inbox"]``;
 3. the lifecycle (gimbal_rt.cycle.lifecycle): BOOTING asks ``hardware.enable()`` once if the
@@ -32,6 +33,20 @@ Owns :class:`Cycle`: per cycle k, on the clock it is handed,
    report applying (``hardware.tau_actual``);
 6. the row (gimbal_rt.cycle.record layout) handed to every sink; goal arrivals.
 
+Controlled stop (the ``stop`` command; SHUTDOWN, the service's own command on SIGTERM, which
+the log keeps as any command, so that replay takes it again; an exception in a cycle): from
+HOLDING / MOVING the reference leaves the planner and decelerates each axis from its current
+reference velocity to rest at STOP_DECEL of the planner's acceleration limit (a constant
+deceleration, never beyond the limit), state STOPPING; the reference at rest, ``stop`` holds
+there (HOLDING); a disabling stop holds STOP_HOLD_S at least, until the measured speeds are
+under STOP_STILL (STOP_SETTLE_S at most), then asks the hardware's quick stop (QUICK_STOPPED,
+then FAULT once the drives are disabled). An
+exception in a cycle is caught in :meth:`Cycle.run`: a ``cycle_error`` event with its
+traceback (once a second at most), a disabling controlled stop (another one while stopping:
+the quick stop at once), and the loop goes on; only ERROR_GIVE_UP_S of exceptions in every
+cycle end it (re-raised). A command's ticket is answered once its transition ended (``stop``
+at rest, ``fault_reset`` / ``enable`` holding or failed), or with ``pending`` after PENDING_S.
+
 Everything is tied to the cycle count k (t = k dt): no clock of its own, no I/O, nothing
 allocated per cycle beyond the row tuple; events only when something happens. Must not import
 drive_emulator or know which hardware it drives (gimbal_rt.hardware.Hardware).
@@ -39,8 +54,10 @@ drive_emulator or know which hardware it drives (gimbal_rt.hardware.Hardware).
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
+import traceback
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Protocol
 
@@ -48,22 +65,41 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gimbal_rt.control.controller import GimbalController
-from gimbal_rt.cycle.clock import Clock, LockstepClock, TimingStats
+from gimbal_rt.cycle.clock import Clock, LockstepClock
 from gimbal_rt.cycle.events import Event
 from gimbal_rt.cycle.inbox import COMMANDS, REPLACE_EVERY_S, GoalInbox, Ticket
 from gimbal_rt.cycle.lifecycle import STATE_CODES, State
 from gimbal_rt.cycle.sinks import Sink
 from gimbal_rt.cycle.spec import CycleSpec
+from gimbal_rt.cycle.timing import TimingStats
 from gimbal_rt.hardware import Hardware
 from gimbal_rt.model import default_params, optical_axis
 from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig, validate_goal
+from gimbal_rt.planner.goals import ID_MAX
 
-__all__ = ["Cycle", "Controller"]
+__all__ = ["Cycle", "Controller", "SHUTDOWN"]
+
+log = logging.getLogger(__name__)
 
 Vec = Sequence[float] | NDArray[np.float64]
 _NAN6 = (math.nan,) * 6
 _ZERO3 = (0.0, 0.0, 0.0)
-_HOLDING, _MOVING = State.HOLDING, State.MOVING
+_HOLDING, _MOVING, _STOPPING = State.HOLDING, State.MOVING, State.STOPPING
+#: the command the service puts to stop for good (SIGTERM): a controlled stop, then the drives
+#: disabled; answered in FAULT. Not one of COMMANDS: zenoh cannot send it.
+SHUTDOWN = "shutdown"
+#: the stop reference's deceleration, a fraction of the planner's acceleration limit per axis
+STOP_DECEL = 0.5
+#: rad/s: measured speeds under this on every axis: at rest (a controlled stop's end)
+STOP_STILL = 0.05  # 3 counts of the drives' velocity quantum (0.016 rad/s)
+#: s a controlled stop holds at rest at least, and at most waits for STOP_STILL
+STOP_HOLD_S, STOP_SETTLE_S = 0.05, 0.5
+#: s a command's ticket waits for its transition before it is answered ``pending``
+PENDING_S = 1.5
+#: characters of a traceback in a ``cycle_error`` event (its end: where it was raised)
+TRACEBACK_MAX = 4000
+#: s of an exception in every cycle after which the loop gives up (re-raises)
+ERROR_GIVE_UP_S = 2.0
 _NEVER = 1 << 62  # a cycle that never comes
 
 
@@ -200,6 +236,9 @@ class Cycle:
         self._fresh: Sequence[bool] = hw.fresh
         # Optional (gimbal_rt.hardware): work between cycles, off the timed path.
         self._idle = getattr(hw, "idle", None)
+        # Optional (gimbal_rt.fieldbus): frames that cannot be the drives', counted there.
+        self._bus_report = getattr(hw, "bus_report", None)
+        self._bus_counts = getattr(hw, "bus_counts", None)
         # Optional, simulation only (gimbal_rt.hardware): the fault-free sensors.
         self._q_clean = getattr(hw, "q_clean", None)
         self._qd_clean = getattr(hw, "qd_clean", None)
@@ -216,6 +255,21 @@ class Cycle:
         self._move_end = -1
         self._arrivals: list[tuple[int, str, tuple[float, float, float]]] = []
         self._seq = 0
+        # Controlled stop (see the module docstring).
+        self._stop_on = False  # the stop reference replaces the planner's
+        self._stop_k0 = 0  # the cycle of its q0, v0
+        self._stop_q0 = [0.0, 0.0, 0.0]
+        self._stop_v0 = [0.0, 0.0, 0.0]
+        self._stop_a = [0.0, 0.0, 0.0]  # signed deceleration per axis
+        self._stop_t = [0.0, 0.0, 0.0]  # s to rest per axis
+        self._stop_rest = -1  # cycle the reference is at rest
+        self._stop_disable = False
+        self._stop_cause = ""
+        # Tickets answered once their transition ended: (ticket, command, deadline cycle).
+        self._pending: list[tuple[Ticket, str, int]] = []
+        self.errors = 0  # exceptions caught in cycles
+        self._step_k = -1
+        self._next_error_k = 0
         self.sinks: list[Sink] = []
         self._on_cycle: tuple[Any, ...] = ()
         self._on_event: tuple[Any, ...] = ()
@@ -244,17 +298,19 @@ class Cycle:
         done = 0
         step = self.step
         try:
-            if stop is None:
-                if n_cycles is None:
-                    raise ValueError("Cycle.run: give n_cycles or a stop event")
-                for _ in range(n_cycles):
+            run = 0  # cycles in a row that raised
+            give_up = max(1, round(ERROR_GIVE_UP_S / self.dt))
+            if stop is None and n_cycles is None:
+                raise ValueError("Cycle.run: give n_cycles or a stop event")
+            is_set = stop.is_set if stop is not None else (lambda: False)
+            while (n_cycles is None or done < n_cycles) and not is_set():
+                try:
                     step()
-                done = n_cycles
-            else:
-                is_set = stop.is_set
-                while (n_cycles is None or done < n_cycles) and not is_set():
-                    step()
-                    done += 1
+                    run = 0
+                except Exception as exc:
+                    run += 1
+                    self._cycle_error(exc, run >= give_up)
+                done += 1
         finally:
             clock.stop()
         return done
@@ -262,6 +318,7 @@ class Cycle:
     def step(self) -> None:
         """One cycle (see the module docstring)."""
         k = self.k
+        self._step_k = k
         hw = self.hardware
         clock = self.clock
         late = clock.wait(k)
@@ -274,12 +331,16 @@ class Cycle:
             s = _NAN6
         # ---- lifecycle
         state = self.state
-        if state is _HOLDING or state is _MOVING:
+        if state is _HOLDING or state is _MOVING or state is _STOPPING:
             cause = self._health()
             if cause is not None:
                 self._quick_stop(k, cause)
+            elif state is _STOPPING:
+                self._stopping(k)
         else:
             self._lifecycle(k)
+        if self._pending and k >= self._pending[0][2]:
+            self._pending_timeout(k)
         # ---- requests (scenario goals enter the inbox at their cycle)
         if k >= self._next_goal_k:
             self._feed_goals(k)
@@ -291,7 +352,7 @@ class Cycle:
         ctrl = self.controller
         ref = self.ref
         state = self.state
-        if state is _HOLDING or state is _MOVING:
+        if state is _HOLDING or state is _MOVING or state is _STOPPING:
             fr = self._fresh
             if not (fr[0] and fr[1] and fr[2]):
                 qm, qdm = self._bridge(k, fr, qm, qdm)
@@ -301,7 +362,10 @@ class Cycle:
             # ---- reference
             planner, ff = self.planner, self.feedforward
             q_ref, qd_ref, qdd_ref = self.q_ref, self.qd_ref, self.qdd_ref
-            if planner is not None:
+            if self._stop_on:
+                self._stop_sample(k)
+                r1, r2, r3 = q_ref.tolist()
+            elif planner is not None:
                 planner.sample(k, q_ref, qd_ref, qdd_ref)
                 r1, r2, r3 = q_ref.tolist()
             else:
@@ -345,7 +409,7 @@ class Cycle:
                 tau = ctrl.step(qm, qdm, ref, None, self._q_clean, self._qd_clean, None)
             span = self._sine_span
             moving = k < self._move_end or span[0] <= k < span[1]
-            if moving is not (self.state is _MOVING):
+            if moving is not (self.state is _MOVING) and self.state is not _STOPPING:
                 self._set_state(k, _MOVING if moving else _HOLDING, None)
         else:
             tau = self._zero  # drives disabled or on their way there: nothing to command
@@ -433,7 +497,8 @@ class Cycle:
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
         """Mode, state, drive states, active fault, goal queue, bridged counts (total, per
-        axis, axes bridging now), timing (any thread; tens of us: fine at 50 Hz)."""
+        axis, axes bridging now), the hardware's bus counts (if it has them), timing (any
+        thread; tens of us: fine at 50 Hz)."""
         hw = self.hardware
         try:
             drives = list(hw.drive_states())
@@ -448,6 +513,7 @@ class Cycle:
                 "bridged_axes": list(self.bridged_axes),
                 "bridging": [i + 1 for i in range(3) if self._bridge_run[i]],
                 "inbox": self.inbox.counts(),
+                **({"bus": self._bus_counts()} if self._bus_counts is not None else {}),
                 "timing": self.timing.snapshot()}
 
     # ------------------------------------------------------------------ events
@@ -463,6 +529,13 @@ class Cycle:
         self.state = new
         self._code = STATE_CODES[new]
         self._emit(k, "state", {"from": old.value, "to": new.value, "cause": cause})
+        if self._pending:
+            if new is _HOLDING:
+                self._resolve(k, ("stop", "fault_reset", "enable"), None)
+            elif new is State.QUICK_STOPPED and old is _STOPPING and not self._stop_disable:
+                self._resolve(k, ("stop",), cause or "quick stop")
+            elif new is State.FAULT:
+                self._resolve(k, (SHUTDOWN,), None)
 
     # ------------------------------------------------------------------ requests
     def _drain(self, k: int) -> None:
@@ -488,7 +561,8 @@ class Cycle:
             request, ticket = entry[0], entry[1]
             if inbox.is_malformed(entry):
                 self._emit(k, "goal_refused", {"id": None, "error": str(request),
-                                               "field": "payload", "request": None})
+                                               "field": getattr(request, "field", "payload"),
+                                               "request": None})
             elif isinstance(request, Mapping) and "command" in request:
                 self._command(k, request, ticket)
             else:
@@ -497,8 +571,12 @@ class Cycle:
                 self._goal(k, request, ticket)
 
     def _report_inbox(self, k: int) -> None:
-        """What the inbox coalesced or dropped since the last report: one event each (if any)."""
+        """What the inbox coalesced or dropped since the last report: one event each (if any);
+        the same for the hardware's frames that cannot be the drives' (``bus_spoof``)."""
         self._next_report = k + self._report_every
+        if self._bus_report is not None:
+            for what, node, n, total in self._bus_report():
+                self._emit(k, "bus_spoof", {"what": what, "node": node, "n": n, "total": total})
         inbox = self.inbox
         sup, drop, full = inbox.superseded, inbox.dropped, inbox.refused_full
         s0, d0, f0 = self._reported
@@ -521,7 +599,8 @@ class Cycle:
     def _goal(self, k: int, request: Any, ticket: Ticket | None) -> None:
         self._seq += 1
         raw_id = request.get("id") if isinstance(request, Mapping) else None
-        gid = raw_id if isinstance(raw_id, str) else None
+        # an id too long for an event is not echoed (validate_goal refuses it, naming it)
+        gid = raw_id if isinstance(raw_id, str) and len(raw_id) <= ID_MAX else None
         cfg = self.planner_cfg
         if not isinstance(request, Mapping):
             self._refuse(k, ticket, None, f"goal: expected a JSON object, got "
@@ -581,28 +660,160 @@ class Cycle:
         extra = sorted(set(request) - {"command"})
         if extra:
             error = f"{extra[0]}: unknown key in a command (only \"command\")"
-        elif cmd not in COMMANDS:
+        elif cmd not in COMMANDS and cmd != SHUTDOWN:
             error = f"command: unknown command {cmd!r} (expected one of {', '.join(COMMANDS)})"
         answer: dict[str, Any] = {"ok": error is None, "command": cmd}
+        wait = False  # answered once the transition ended (see _resolve)
         if error is None:
-            if cmd == "stop":
-                if self.state.running:
-                    self._replace_pending(k, "stop")
-                    self._hold((self.ref[0], self.ref[1], self.ref[2]))
-                    self._set_state(k, State.HOLDING, "stop")
+            if cmd == "stop" or cmd == SHUTDOWN:
+                disable = cmd == SHUTDOWN
+                state = self.state
+                if state.running or state is _STOPPING:
+                    self._begin_stop(k, "stop" if not disable else "shutdown", disable)
+                    wait = True
+                elif disable and state is State.BOOTING:
+                    self._quick_stop(k, "shutdown")
+                    wait = True
+                elif disable and state is State.QUICK_STOPPED:
+                    wait = True  # FAULT once the drives are disabled
+            elif self.state is _STOPPING:
+                pass  # the loop is closed, on its way to rest: nothing to enable
             else:
                 if cmd == "fault_reset":
                     self._emit(k, "fault_reset", {})
                 if not self.state.running:
                     self._enable_wanted = True
+                    wait = True
                     if self.state is not State.QUICK_STOPPED:
                         self._hw_enable()  # from QUICK_STOPPED: once it is FAULT
+                        # a re-configuration that failed at once (gimbal_rt.fieldbus): not ok
+                        error = getattr(self.hardware, "enable_error", None)
+                        if error is not None:
+                            answer["ok"] = False
+                            answer["error"] = error
+                            wait = False
         else:
             answer["error"] = error
         answer["state"] = self.state.value
         self._emit(k, "command", {"command": cmd, "ok": error is None, "error": error})
         if ticket is not None:
+            if wait:
+                self._pending.append((ticket, str(cmd), k + max(1, round(PENDING_S / self.dt))))
+            else:
+                ticket.set(answer)
+
+    def _resolve(self, k: int, commands: tuple[str, ...], error: str | None) -> None:
+        """Answer the pending tickets of ``commands``: ok with the state now, or not ok with
+        ``error``."""
+        keep = []
+        for entry in self._pending:
+            ticket, cmd, _ = entry
+            if cmd not in commands:
+                keep.append(entry)
+                continue
+            answer: dict[str, Any] = {"ok": error is None, "command": cmd,
+                                      "state": self.state.value}
+            if error is not None:
+                answer["error"] = error
             ticket.set(answer)
+        self._pending = keep
+
+    def _pending_timeout(self, k: int) -> None:
+        """Tickets whose transition outlasts PENDING_S: answered ``pending``, the ``state``
+        event will say how it ended."""
+        while self._pending and self._pending[0][2] <= k:
+            ticket, cmd, _ = self._pending.pop(0)
+            ticket.set({"ok": True, "pending": True, "event": "state", "command": cmd,
+                        "state": self.state.value})
+
+    # ------------------------------------------------------------------ controlled stop
+    def _begin_stop(self, k: int, cause: str, disable: bool) -> None:
+        """The reference decelerates from its current state to rest (module docstring)."""
+        if self.state is _STOPPING:
+            if disable and not self._stop_disable:
+                self._stop_disable = True
+                self._stop_cause = cause
+            return
+        self._replace_pending(k, "stop")
+        self._sines = []
+        self._sine_span = (0, 0)
+        self._move_end = -1
+        cfg = self.planner_cfg
+        dt = self.dt
+        t_max = 0.0
+        for i in range(3):
+            q0, v0 = float(self.ref[i]), float(self.qd_ref[i])
+            a = STOP_DECEL * cfg.max_acceleration[i] if cfg is not None else math.inf
+            t = abs(v0) / a if v0 == v0 and a > 0.0 else 0.0
+            self._stop_q0[i] = q0
+            self._stop_v0[i] = v0 if t > 0.0 else 0.0
+            self._stop_a[i] = (-a if v0 > 0.0 else a) if t > 0.0 else 0.0
+            self._stop_t[i] = t
+            t_max = max(t_max, t)
+        self._stop_k0 = k - 1  # q0, v0: the reference of the cycle before (it goes on from it)
+        self._stop_on = True
+        self._stop_rest = k - 1 + math.ceil(t_max / dt - 1e-9)
+        self._stop_disable = disable
+        self._stop_cause = cause
+        self._set_state(k, _STOPPING, cause)
+
+    def _stop_sample(self, k: int) -> None:
+        """The stop reference at cycle ``k`` into q_ref, qd_ref, qdd_ref."""
+        t = (k - self._stop_k0) * self.dt
+        q_ref, qd_ref, qdd_ref = self.q_ref, self.qd_ref, self.qdd_ref
+        for i in range(3):
+            ti = self._stop_t[i]
+            v0, a, q0 = self._stop_v0[i], self._stop_a[i], self._stop_q0[i]
+            if t < ti:
+                q_ref[i] = q0 + v0 * t + 0.5 * a * t * t
+                qd_ref[i] = v0 + a * t
+                qdd_ref[i] = a
+            else:
+                q_ref[i] = q0 + v0 * ti + 0.5 * a * ti * ti
+                qd_ref[i] = 0.0
+                qdd_ref[i] = 0.0
+
+    def _stopping(self, k: int) -> None:
+        """STOPPING: at rest (the reference, then the measured speeds), hold or disable."""
+        rest = self._stop_rest
+        if k < rest or (self._stop_disable and k < rest + STOP_HOLD_S / self.dt):
+            return
+        qd = self.hardware.qd_meas
+        still = abs(qd[0]) < STOP_STILL and abs(qd[1]) < STOP_STILL and abs(qd[2]) < STOP_STILL
+        if self._stop_disable and not still and k < rest + STOP_SETTLE_S / self.dt:
+            return  # the reference at rest: holding (stop) at once, disabling once still
+        self._stop_sample(k)
+        pose = (float(self.q_ref[0]), float(self.q_ref[1]), float(self.q_ref[2]))
+        self._stop_on = False
+        self._hold(pose)
+        if self._stop_disable:
+            self._quick_stop(k, self._stop_cause)
+        else:
+            self._set_state(k, _HOLDING, self._stop_cause)
+
+    def _cycle_error(self, exc: Exception, give_up: bool) -> None:
+        """An exception in a cycle (module docstring); the cycle's count moves on."""
+        k = self._step_k if self._step_k >= 0 else self.k
+        if self.k == k:
+            self.k = k + 1  # that cycle's slot is spent
+        self.errors += 1
+        line = f"{type(exc).__name__}: {exc}"[:200]
+        if k >= self._next_error_k or give_up:
+            self._next_error_k = k + max(1, round(1.0 / self.dt))
+            text = "".join(traceback.format_exception(exc))[-TRACEBACK_MAX:]
+            log.error("cycle %d: %s", k, text)
+            self._emit(k, "cycle_error", {"error": line, "traceback": text,
+                                          "count": self.errors})
+        state = self.state
+        if state is _STOPPING or give_up:
+            self._stop_on = False
+            self._quick_stop(k, f"cycle_error: {line}")  # the stop itself failed
+        elif state.running:
+            self._begin_stop(k, f"cycle_error: {line}", True)
+        elif state is State.BOOTING:
+            self._quick_stop(k, f"cycle_error: {line}")
+        if give_up:
+            raise exc
 
     # ------------------------------------------------------------------ lifecycle
     def _hw_enable(self) -> None:
@@ -621,6 +832,7 @@ class Cycle:
             self._quick_stop(k, f"loop: stalled {late * 1e3:.1f} ms ({skipped} cycles missed)")
 
     def _quick_stop(self, k: int, cause: str) -> None:
+        self._stop_on = False
         self.hardware.quick_stop()
         if self.bridged:
             self._end_bridging(k)
@@ -646,7 +858,8 @@ class Cycle:
                     self._enable_failed(k, cause)
                     self._set_state(k, State.FAULT, cause)
         elif state is State.QUICK_STOPPED:
-            if not hw.enabled:
+            # optional (gimbal_rt.fieldbus): every power stage off, the stop ramps ended
+            if not hw.enabled and getattr(hw, "disabled", True):
                 self._set_state(k, State.FAULT, self.cause)
                 if self._enable_wanted:
                     self._hw_enable()
@@ -664,6 +877,8 @@ class Cycle:
         self._enable_pending = False
         self.cause = cause
         self._emit(k, "enable_failed", {"cause": cause})
+        if self._pending:
+            self._resolve(k, ("fault_reset", "enable"), f"enable failed: {cause}")
 
     def _can_arm(self) -> bool:
         """The drives enabled and every axis's measurement this SYNC's (``fresh``): the only
@@ -701,12 +916,19 @@ class Cycle:
             pose = tuple(min(max(pose[i], cfg.joint_ranges[i][0]), cfg.joint_ranges[i][1])
                          for i in range(3))  # type: ignore[assignment]
         self.controller.reset(pose, _ZERO3, hold=self.feedforward is None)
+        ipd = getattr(self.controller, "ipd", None)
+        if self.feedforward is not None and ipd is not None:
+            # the tracking form (P on q - r, r = pose): its first torque is the feed-forward's
+            # hold of the pose alone, as the I-PD form's is the integrators' (bumpless)
+            ipd.reset(pose, _ZERO3, _ZERO3, w=1.0)
         self._hold(pose)
         self.timing.in_a_row = 0
         self._set_state(k, State.HOLDING, None)
 
     def _hold(self, pose: tuple[float, float, float]) -> None:
-        """Replace the reference by a rest at ``pose`` (the scripted reference ends)."""
+        """Replace the reference by a rest at ``pose`` (the scripted reference and a stop's
+        end)."""
+        self._stop_on = False
         if self.planner_cfg is not None:
             self.planner = Planner(self.planner_cfg, pose)
         self._base[:] = pose

@@ -35,11 +35,23 @@ EVENT_KINDS: Mapping[str, tuple[str, ...]] = {
     "timing": ("overruns", "lateness_us", "stall_ms", "skipped"),
     "bridged": ("axis", "phase", "cycles", "count"),
     "log_dropped": ("n",),
+    # frames that cannot be the drives' (gimbal_rt.fieldbus.master), at most once per second
+    # per ``what`` and node: "implausible" / "duplicate" TPDO1s (not used), "spoofed_boot",
+    # "heartbeat" (contradicting the node's PDOs), "foreign_sync" (``node`` None); ``n``:
+    # since the last such event, ``total``: since the start
+    "bus_spoof": ("what", "node", "n", "total"),
+    # raised by the service, not the cycle (k None): the MCAP log's writer ended
+    # (gimbal_rt.log.sink.McapSink.health); ``cycle``: the cycle count then
+    "log_failed": ("error", "file", "cycle"),
     # the inbox under load (gimbal_rt.cycle.inbox), at most once per second each: goals
     # superseded by a newer one before reaching the planner; goals refused at once
     # (``refused_full``, ticketed) or dropped (``dropped``, ticketless) by a full inbox.
     # ``n``: since the last such event, ``total``: since the start.
     "goals_coalesced": ("n", "total"),
+    # an exception in a cycle (at most once per second): ``error`` its one line, ``traceback``
+    # its text (the last TRACEBACK_MAX characters), ``count`` exceptions since the start; the
+    # cycle goes on (a controlled stop, then the drives disabled)
+    "cycle_error": ("error", "traceback", "count"),
     "goal_dropped": ("n", "dropped", "refused_full", "total"),
 }
 

@@ -40,17 +40,22 @@ whatever the inbox's rules.
 Threads: producers serialise on a lock; the cycle only ``acquire(blocking=False)``s it (a
 producer inside: nothing taken this cycle, the next cycle tries again): it never waits.
 
-A polled source (:meth:`GoalInbox.attach`): a producer that runs no Python per request, e.g. the
-service's zenoh subscriber on ``goal`` with zenoh's own ring channel (zenoh's threads only store
-the sample; see gimbal_rt.service.zenoh_io). The cycle pulls at most ``source_per_cycle``
-payloads from it per cycle (:meth:`GoalInbox.pull`, inside the drain, on the cycle's thread:
-``poll()`` returns the next payload or None, ``parse(payload)`` the request or an Exception
-saying why it is malformed, a few us for a goal's JSON) and feeds them through the same
+Malformed payloads (:meth:`GoalInbox.put_malformed`, from a parser thread such as the
+service's "zenoh-goals", gimbal_rt.service.zenoh_io): the exception saying why, as an entry
+the cycle answers with a ``goal_refused`` event (``take`` returns ``(exception, None)``);
+counted ``malformed``, at most ``capacity`` pending (beyond: dropped, counted ``dropped``),
+so a flood of garbage costs the cycle no more than a flood of goals. The service parses
+off the cycle's thread and hands over parsed dicts only: the cycle never sees bytes.
+
+A polled source (:meth:`GoalInbox.attach`): a producer that runs no Python per request, whose
+payloads the cycle parses itself (cheap, trusted sources only: the service no longer attaches
+one, since a payload's parse is bounded only by its size). The cycle pulls at most
+``source_per_cycle`` payloads from it per cycle (:meth:`GoalInbox.pull`, inside the drain,
+on the cycle's thread: ``poll()`` returns the next payload or None, ``parse(payload)`` the
+request or an Exception saying why it is malformed) and feeds them through the same
 coalescing and bounds as ``put`` (ticketless). A malformed payload becomes an entry the cycle
 answers with a ``goal_refused`` event (``take`` returns ``(exception, None)`` for it).
-What the source holds beyond what is pulled is the source's to bound: zenoh's ring keeps the
-newest samples and overwrites the oldest, uncounted here; for ticketless replacing goals that
-is what coalescing would have done anyway (only the newest is planned).
+What the source holds beyond what is pulled is the source's to bound.
 """
 
 from __future__ import annotations
@@ -128,6 +133,7 @@ class GoalInbox:
         self._lock = threading.Lock()
         self._goals = 0  # live goals pending (not scenario, not superseded)
         self._cmds = 0
+        self._bad = 0  # malformed entries pending
         self._replace: list[Any] | None = None  # the pending ticketless replacing goal
         #: Counters since the start (read with :meth:`counts`).
         self.put_total = 0
@@ -186,12 +192,26 @@ class GoalInbox:
                     if self._add(request, None, _kind(request, None)) is not None:
                         self.dropped += 1
                 else:
-                    self.malformed += 1
-                    self.queue.append([request, None, _BAD])
+                    self._add_bad(request)
             self.pulled += n
             return n
         finally:
             lock.release()
+
+    def put_malformed(self, error: Exception) -> None:
+        """A payload a producer found malformed (``error`` says why): the cycle refuses it with
+        a ``goal_refused`` event. Bounded (see the module docstring); never blocks for long."""
+        with self._lock:
+            self._add_bad(error)
+
+    def _add_bad(self, error: Exception) -> None:
+        """The lock is held."""
+        self.malformed += 1
+        if self._bad >= self.capacity:
+            self.dropped += 1
+            return
+        self._bad += 1
+        self.queue.append([error, None, _BAD])
 
     def _add(self, request: Mapping[str, Any], ticket: Ticket | None, kind: int) -> int | None:
         """Append (or coalesce) one non-scenario request; the lock is held. None when taken,
@@ -265,6 +285,8 @@ class GoalInbox:
                 q.popleft()
                 if kind == _CMD:
                     self._cmds -= 1
+                elif kind == _BAD:
+                    self._bad -= 1
                 elif kind == _GOAL or kind == _REPLACE:
                     self._goals -= 1
                     if e is self._replace:
@@ -299,7 +321,7 @@ class GoalInbox:
 
     def counts(self) -> dict[str, int]:
         """Pending requests, and since the start: put, superseded, dropped, refused_full,
-        pulled (from the source), malformed (of those)."""
+        pulled (from the source), malformed (put_malformed's and the source's)."""
         return {"pending": self._goals + self._cmds, "put": self.put_total,
                 "superseded": self.superseded, "dropped": self.dropped,
                 "refused_full": self.refused_full, "pulled": self.pulled,

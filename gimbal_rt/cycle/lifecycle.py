@@ -4,7 +4,10 @@ Owns :class:`State` and the numeric code of each state in the record's ``state``
 BOOTING (drives not yet enabled) -> HOLDING (at rest on its reference) <-> MOVING (a goal or a
 sine moves the reference); a health cause -> QUICK_STOPPED (quick stop requested) -> FAULT
 (drives disabled); ``fault_reset`` / ``enable`` -> HOLDING at the current pose once the drives
-are enabled again. The reactions live in gimbal_rt.cycle.cycle. Must not act on hardware.
+are enabled again. A controlled stop (the ``stop`` command, SIGTERM, an exception in the cycle):
+HOLDING / MOVING -> STOPPING (the reference decelerates to rest within the planner's limits, the
+loop still closed) -> HOLDING (``stop``) or, to disable, QUICK_STOPPED -> FAULT. The reactions
+live in gimbal_rt.cycle.cycle. Must not act on hardware.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ class State(enum.Enum):
     MOVING = "moving"
     QUICK_STOPPED = "quick-stopped"
     FAULT = "fault"
+    STOPPING = "stopping"  # last: the record codes of the others stay as they were
 
     @property
     def code(self) -> float:
@@ -28,7 +32,8 @@ class State(enum.Enum):
 
     @property
     def running(self) -> bool:
-        """True where the controller closes the loop (HOLDING, MOVING)."""
+        """True where the controller closes the loop on a goal's reference (HOLDING, MOVING;
+        STOPPING closes it too, on its stop reference, and takes no goals)."""
         return self is State.HOLDING or self is State.MOVING
 
 

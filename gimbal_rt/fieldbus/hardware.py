@@ -7,6 +7,12 @@ ones); the simulated truth, where there is one, comes from an optional callable.
 Position targets (mode CSP, the drives' own cascade closing the loop): a master started with
 ``MasterConfig(mode=Mode.CSP)`` takes :meth:`FieldbusHardware.write_positions` instead of
 :meth:`FieldbusHardware.write`; ``position_mode`` says which one the hardware takes.
+
+Frames that could not be the drives' (a TPDO1 that jumps, a duplicate, a spoofed boot-up, a
+foreign SYNC, a contradicting heartbeat): never used as measurements (``fresh`` stays False, the
+cycle bridges), counted in :meth:`FieldbusHardware.bus_counts` and handed to the cycle as
+``bus_spoof`` events by :meth:`FieldbusHardware.bus_report`. ``disabled``: every drive's power
+stage off (a quick stop's ramps ended), which the cycle waits for before FAULT.
 """
 
 from __future__ import annotations
@@ -63,8 +69,19 @@ class FieldbusHardware:
         self.master.enable()
 
     @property
+    def enable_error(self) -> str | None:
+        """Why the last ``enable`` failed at once (re-configuring a drive), None if it did not:
+        the cycle's answer to the command then says so."""
+        return self.master.enable_error
+
+    @property
     def enabled(self) -> bool:
         return self.master.enabled
+
+    @property
+    def disabled(self) -> bool:
+        """Every drive's power stage off (the quick stop's ramps ended, brakes engaged)."""
+        return self.master.disabled
 
     def drive_states(self) -> tuple[str, ...]:
         return self.master.drive_states()
@@ -82,6 +99,15 @@ class FieldbusHardware:
     def torque_quantum(self) -> tuple[float, ...]:
         """The resolution of the torques written (N m per axis), from the drives' 0x6076."""
         return self.master.torque_quantum
+
+    def bus_counts(self) -> dict[str, object]:
+        """Frames that could not be the drives' (Cia402Master.bus_counts), for the status."""
+        return self.master.bus_counts()
+
+    def bus_report(self) -> list[tuple[str, int | None, int, int]]:
+        """(what, node, count since, total) counted since the last call (the cycle's
+        ``bus_spoof`` events, once a second at most)."""
+        return self.master.bus_report()
 
     @property
     def missed(self) -> int:

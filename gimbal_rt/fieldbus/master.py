@@ -7,17 +7,31 @@ it, writing the cycle period it runs at (0x1006), mapping the PDOs from the EDS 
 controlword + target torque; CSP: RPDO2 controlword + target position; TPDO1, TPDO2), the walk
 to OPERATION ENABLED, then per cycle: SYNC out, the TPDO1s in (positions and velocities in SI),
 the RPDOs out (torques in SI converted to per mille, or positions to counts). It prints the bus
-load of the configured cycle at start-up.
+load of the configured cycle at start-up. One master per bus: before it sends anything it
+listens (OTHER_MASTER_LISTEN_S, at least 3 cycles) for frames only a master sends and
+refuses to start naming them. It writes the quick stop option (0x605A: the ramp, then SWITCH ON
+DISABLED) and the drives' holding-brake release delay (0x2050:02, where the EDS has it).
+:meth:`Cia402Master.shutdown` follows a quick stop's ramp before it disables.
 
 Drive health, watched every cycle at O(frames): heartbeat consumer for every node (loss after
 ``heartbeat_factor`` x the producer time, on the master's own time base: the SYNC count in
 lockstep with a pump, CLOCK_MONOTONIC otherwise, never the controller's clock), TPDO2
 statusword, EMCY, TPDO1 freshness (``max_missed`` in a row), boot-up of a node that restarted.
 The first cause is latched in :meth:`Cia402Master.health` until :meth:`Cia402Master.enable`.
+
 :meth:`quick_stop` and :meth:`enable` only set the controlwords the next RPDOs carry; the walks
 progress in :meth:`sync` from the statuswords. One blocking part, by choice: ``enable`` redoes
-the SDO configuration of a drive that booted again before its walk (a few ms; it is called
-when nothing is controlled, the drives quick-stopped or faulted).
+the SDO configuration of a drive that booted again before its walk, after NMT
+pre-operational (so that the re-mapping is allowed whatever state it was left in), a few ms;
+it is called when nothing is controlled, the drives quick-stopped or faulted.
+
+A bus that is harder to fool (docs/fieldbus.md "Frames that cannot be the drives'"), a few
+comparisons per frame: a boot-up is a restart only if the node then falls silent (a TPDO1 or an
+operational heartbeat after it: a spoofed or glitched frame, counted, no stop); a TPDO1 whose
+position jumps further than the last one used allows (:func:`accel_bound`) is not used (the
+cycle bridges it), nor is one beyond one per SYNC sent; a SYNC this master did not send and
+a heartbeat that contradicts the node's PDOs are counted. :meth:`Cia402Master.bus_counts` gives
+the counters, :meth:`Cia402Master.bus_report` what changed since it was last asked.
 
 Must not import ``drive_emulator``: the master cannot tell an emulated drive from a real one.
 Lockstep: give ``pump`` (e.g. an embedded emulator's ``poll``) and every wait becomes "let the
@@ -27,6 +41,7 @@ master waits on the bus in real time, up to its timeouts.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import struct
@@ -54,7 +69,7 @@ from protocol.cia301 import (
     NmtCommand,
     emcy_text,
 )
-from protocol.cia402 import Command, Mode, State, command_word, decode_state, path_to
+from protocol.cia402 import Command, Mode, QuickStop, State, command_word, decode_state, path_to
 from protocol.eds import Dictionary, load_dictionary
 from protocol.pdo import (
     RPDO_COMM,
@@ -67,13 +82,35 @@ from protocol.pdo import (
 )
 from protocol.scaling import INT32_MAX, Scaling
 
-__all__ = ["MasterConfig", "MasterError", "Cia402Master", "DriveFault", "FrameTap"]
+__all__ = ["MasterConfig", "MasterError", "Cia402Master", "DriveFault", "FrameTap",
+           "accel_bound", "BUS_COUNTERS"]
 
 log = logging.getLogger(__name__)
 #: s of TPDO1s missing in a row tolerated while the drives are walked to OPERATION ENABLED
 ENABLE_GRACE_S = 0.05
 _EMCY = struct.Struct("<HB5s")
 _SDO_HEAD = struct.Struct("<BHB")
+
+#: TPDO1 plausibility: encoder counts added to the bound (quantisation, noise, a late latch).
+PLAUSIBLE_COUNTS = 8
+#: ... and the factor on the torque-limited acceleration (Coriolis, model error, another plant).
+PLAUSIBLE_ACCEL_FACTOR = 2.0
+#: SYNC intervals after a boot-up's own in which a TPDO1 or an operational heartbeat of the
+#: node shows it did not restart (a real restart is pre-operational: no TPDO, heartbeat 0x7F).
+BOOT_WINDOW = 2
+#: Periods the TPDO1 bound may add for answers received since the last one used, beyond the
+#: SYNC intervals (a drive answering a backlog of SYNCs in a burst)
+RX_SLACK = 8
+#: s listened before the NMT reset for another master's frames (at least 3 SYNC periods)
+OTHER_MASTER_LISTEN_S = 0.05
+#: s a shut-down waits for the quick stop's ramp before disabling anyway
+#: ms a drive's holding brake (EDS 0x2050:02) stays engaged after OPERATION ENABLED: every
+#: drive enabled and the cycle's first torques (the pose's hold) applied before it lets go
+BRAKE_RELEASE_MS = 50
+SHUTDOWN_RAMP_S = 0.5
+#: What :meth:`Cia402Master.bus_counts` counts per node (key: what is counted), besides
+#: ``foreign_sync`` (SYNCs this master did not send, for the whole bus).
+BUS_COUNTERS = ("implausible", "duplicate", "spoofed_boot", "heartbeat")
 
 #: Called for every frame sent and received: (CLOCK_MONOTONIC s, arbitration id, data, is_rx).
 FrameTap = Callable[[float, int, bytes, bool], None]
@@ -88,6 +125,39 @@ _UNPOWERED = (State.SWITCH_ON_DISABLED, State.NOT_READY_TO_SWITCH_ON, State.FAUL
 
 def _label(state: State | None) -> str:
     return state.label if state is not None else "UNKNOWN"
+
+
+def _bus_echoes(bus: can.BusABC) -> bool:
+    """The bus hands a sender its own frames back: python-can's udp_multicast always (IP
+    multicast loop), the others with receive_own_messages (virtual keeps it as an attribute)."""
+    return type(bus).__name__ == "UdpMulticastBus" or getattr(
+        bus, "receive_own_messages", False) is True
+
+
+def accel_bound(tau_max: Sequence[float], params: object | None = None) -> tuple[float, ...]:
+    """The largest |qdd_i| (rad/s^2) the gimbal can have with |tau_j| <= ``tau_max[j]`` (N m),
+    over a grid of the poses that matter (q2, q3; the mass matrix does not depend on q1):
+    max over q of (|M(q)^-1| tau_max + |M(q)^-1 g(q)|)_i, times PLAUSIBLE_ACCEL_FACTOR. From
+    gimbal_rt.model (``params``: its GimbalParams, None for the defaults), imported here only."""
+    from gimbal_rt.model.dynamics import gravity_torque, mass_matrix
+    from gimbal_rt.model.params import GimbalParams
+
+    p = params if isinstance(params, GimbalParams) else None
+    tau: NDArray[np.float64] = np.abs(np.asarray(tau_max, dtype=np.float64))
+    best: NDArray[np.float64] = np.zeros(3)
+    grid = np.linspace(-math.pi, math.pi, 25)
+    for q2 in grid:
+        for q3 in grid:
+            q = (0.0, float(q2), float(q3))
+            m_inv = np.asarray(np.linalg.inv(mass_matrix(q, p)), dtype=np.float64)
+            g: NDArray[np.float64] = np.asarray(gravity_torque(q, p), dtype=np.float64)
+            best = np.maximum(best, np.abs(m_inv).dot(tau) + np.abs(m_inv.dot(g)))
+    return tuple(float(x) * PLAUSIBLE_ACCEL_FACTOR for x in best)
+
+
+@functools.lru_cache(maxsize=8)
+def _accel_bound_cached(tau_max: tuple[float, ...]) -> tuple[float, ...]:
+    return accel_bound(tau_max)
 
 
 class MasterError(ValueError):
@@ -116,6 +186,9 @@ class MasterConfig:
     tpdo_timeout: float | None = None  # s a cycle waits for its TPDO1s (None: half a cycle)
     dup_window: float = 0.05  # s listened after boot-ups / first SDO answers for duplicates
     enable_timeout: float = 1.0  # s (of cycles) allowed for the walk to OPERATION ENABLED
+    #: rad/s^2 bounding a TPDO1's jump (docs/fieldbus.md); None: accel_bound of the model's
+    #: default parameters and the drives' torque limit (0x6076 x 0x6072); 0: no check
+    accel_max: float | None = None
 
     def __post_init__(self) -> None:
         if not self.nodes or not all(isinstance(n, int) and 1 <= n <= 127 for n in self.nodes):
@@ -141,6 +214,9 @@ class MasterConfig:
             raise ValueError(f"fieldbus.tpdo_timeout: expected > 0 s, got {self.tpdo_timeout!r}")
         if not self.dup_window >= 0:
             raise ValueError(f"fieldbus.dup_window: expected >= 0 s, got {self.dup_window!r}")
+        if self.accel_max is not None and not (0 <= self.accel_max < math.inf):
+            raise ValueError(f"fieldbus.accel_max: expected a finite number >= 0 rad/s^2 or "
+                             f"None, got {self.accel_max!r}")
 
 
 @dataclass(frozen=True)
@@ -224,6 +300,41 @@ class Cia402Master:
         self._tpdo_wait = (cfg.tpdo_timeout if cfg.tpdo_timeout is not None
                            else 0.5 * cfg.cycle)
         self.tx_errors = 0
+        # Frames that cannot be the drives' (module docstring), counted per node.
+        self.implausible = [0] * n  # TPDO1s not used: a jump no torque could make
+        self.duplicate = [0] * n  # TPDO1s beyond one per SYNC (not used)
+        self.spoofed_boot = [0] * n  # boot-ups of a node that went on sending (not restarts)
+        self.hb_contradiction = [0] * n  # heartbeats saying other than the node's PDOs do
+        self.foreign_sync = 0  # SYNCs this master did not send
+        self._reported = {what: [0] * n for what in BUS_COUNTERS}
+        self._reported_sync = 0
+        self._acc_k = [-1] * n  # SYNC interval of the last TPDO1 used (-1: none since start)
+        self._acc_q = [0.0] * n  # its position (rad)
+        self._acc_v = [0.0] * n  # the speed the next one's bound assumes (_set_acc_v)
+        self._dt = cfg.cycle
+        self._cand_k = [-1] * n  # a TPDO1 not used, of an interval with none used (-1: none)
+        self._cand_q = [0.0] * n
+        self._cand_qd = [0.0] * n
+        self._cand_pos = [0] * n
+        self._cand_vq = [0.0] * n
+        self._cand_n = [0] * n  # intervals in a row of one such frame each, agreeing
+        self._rx_k = [-1] * n  # SYNC interval of the last TPDO1 received, used or not
+        # TPDO1s the node owes: +1 per SYNC sent, -1 per TPDO1 used; a TPDO1 when it owes none
+        # is a duplicate. At most max_missed + 1 (a lagging drive's backlog: more stops it
+        # anyway), and one forgiven per SYNC after one it answered (answers that were lost,
+        # not late), so that lost frames do not open the door for good.
+        self._owed = [0] * n
+        self._owed_max = cfg.max_missed + 1
+        self._rx_n = [0] * n  # TPDO1s received since the last one used
+        self._boot_k = [-1] * n  # SYNC interval of a boot-up not yet judged (-1: none)
+        self._accel = [0.0] * n  # rad/s^2 (0: no check), set at start-up
+        self._margin = [0.0] * n  # rad: PLAUSIBLE_COUNTS
+        self._vlim = [math.inf] * n  # rad/s: twice the drive's maximum speed 0x2020:01 (EDS)
+        self._echoes = _bus_echoes(self.bus)
+        self._sync_owed = 0  # own SYNCs whose echo has not come back yet (echoing bus only)
+        self._configuring = False  # enable() re-configures a drive: its NMT changes are ours
+        #: Why the last enable() failed at once (a re-configuration), None if it did not.
+        self.enable_error: str | None = None
 
     def close(self) -> None:
         if self._own_bus:
@@ -250,6 +361,11 @@ class Cia402Master:
             if self._cause is None:
                 self._cause = f"bus: send of 0x{msg.arbitration_id:03X} failed: {exc}"
 
+    def _send_sync(self) -> None:
+        if self._echoes:  # its echo is ours; at most two owed (an echo lost is not a debt)
+            self._sync_owed = self._sync_owed + 1 if self._sync_owed < 2 else 2
+        self._tx(self._sync)
+
     def _send(self, cob: int, data: bytes | bytearray) -> None:
         self._tx(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
 
@@ -271,10 +387,7 @@ class Cia402Master:
             i, st = t1
             if len(msg.data) >= st.size:
                 pos, vel = st.unpack_from(msg.data)
-                self._pos_raw[i] = pos
-                self.q[i] = pos * self._pos_f[i]
-                self.qd[i] = vel * self._vel_f[i]
-                self.fresh[i] = True
+                self._on_tpdo1(i, pos, vel)
             return
         t2 = self._tpdo2.get(cob)
         if t2 is not None:
@@ -294,6 +407,12 @@ class Cia402Master:
                 self.q_true[i] = st.unpack_from(msg.data)[0]
                 self._true_fresh[i] = True
             return
+        if cob == SYNC:
+            if self._sync_owed > 0:
+                self._sync_owed -= 1  # the echo of our own
+            else:
+                self.foreign_sync += 1
+            return
         node = cob & 0x7F
         i = self._index.get(node, -1)
         if i < 0:
@@ -302,8 +421,18 @@ class Cia402Master:
         if function == HEARTBEAT and len(msg.data) >= 1:
             self._hb_t[i] = self.now()
             self._hb_lost[i] = False
-            if msg.data[0] == 0:
+            nmt = msg.data[0] & 0x7F
+            if nmt == 0:
                 self._on_boot(node, i)
+            elif self._phase != _OFF and not self._configuring:
+                if nmt == 0x05:  # operational
+                    if self._boot_k[i] >= 0:  # after a boot-up: it did not restart
+                        self._boot_k[i] = -1
+                        self.spoofed_boot[i] += 1
+                elif nmt not in (0x04, 0x7F) or (self._rx_k[i] >= 0
+                                                 and self.k - self._rx_k[i] <= 1):
+                    # not a state, or stopped / pre-operational while its TPDO1s flow
+                    self.hb_contradiction[i] += 1
         elif function == EMCY and len(msg.data) == 8:
             code, reg, data = _EMCY.unpack(msg.data)
             self.faults.append(DriveFault(node, code, reg, data))
@@ -317,12 +446,136 @@ class Cia402Master:
     def _on_boot(self, node: int, i: int) -> None:
         self.booted.add(node)
         self._boots[i] += 1
-        if self._phase != _OFF:
-            # the drive restarted: its configuration is gone (enable() redoes it)
-            self._rebooted.add(node)
-            self._state[i] = None
-            if self._cause is None:
-                self._cause = f"node {node}: boot-up seen (the drive restarted)"
+        if self._phase != _OFF and not self._configuring and self._boot_k[i] < 0:
+            # judged by what the node does next (_check): a restarted drive falls silent
+            self._boot_k[i] = self.k
+
+    def _restarted(self, i: int) -> None:
+        """A boot-up, then neither TPDO1 nor an operational heartbeat: the drive restarted, its
+        configuration is gone (enable() redoes it)."""
+        self._boot_k[i] = -1
+        node = self.nodes[i]
+        self._rebooted.add(node)
+        self._state[i] = None
+        self._acc_k[i] = -1  # its measurements start afresh
+        self._cand_k[i] = -1
+        if self._cause is None:
+            self._cause = f"node {node}: boot-up seen (the drive restarted)"
+
+    def _on_tpdo1(self, i: int, pos: int, vel: int) -> None:
+        """A TPDO1: used (``q``, ``qd``, ``fresh``) if the node owes one (one per SYNC) and it is
+        plausible after the last one used (docs/fieldbus.md), else counted and dropped. The
+        dropped ones of intervals where nothing was used are a candidate track: two intervals
+        in a row of one frame each that agree with each other are the drive's own sensor that
+        moved (a sensor fault, the FTC's business), and :meth:`_check` uses the second."""
+        k = self.k
+        self._rx_k[i] = k
+        if self._boot_k[i] >= 0:  # it answers SYNCs after its boot-up: it did not restart
+            self._boot_k[i] = -1
+            self.spoofed_boot[i] += 1
+        rx_n = self._rx_n
+        r = rx_n[i] = rx_n[i] + 1
+        owed = self._owed
+        if owed[i] <= 0:  # the drive answers each SYNC once: this one answers none
+            self.duplicate[i] += 1
+            return
+        q = pos * self._pos_f[i]
+        qd = vel * self._vel_f[i]
+        ka = self._acc_k[i]
+        # Periods since the last one used: the SYNC intervals, or more when its answers come
+        # in a burst (a lagging drive: each answer in order is one period on), at most
+        # RX_SLACK more (a flood of frames must not widen the bound without end).
+        n = k - ka
+        if r > n:
+            n = r if r < n + RX_SLACK else n + RX_SLACK
+        if n < 1:
+            n = 1
+        t = n * self._dt
+        if ka >= 0:
+            a = self._accel[i]
+            if a:  # |dq| <= v t + a t^2 / 2 + margin, |qd| <= vlim (see _plausible)
+                bound = self._acc_v[i] * t + 0.5 * a * t * t + self._margin[i]
+                dq = q - self._acc_q[i]
+                vlim = self._vlim[i]
+                if dq > bound or dq < -bound or qd > vlim or qd < -vlim:
+                    self._reject(i, k, q, qd, pos)
+                    return
+            w = (q - self._acc_q[i]) / t
+        else:
+            w = 0.0
+        # inline _set_acc_v (every TPDO1 comes through here)
+        v = qd if qd >= 0.0 else -qd
+        if w < 0.0:
+            w = -w
+        if w > v:
+            v = w
+        vlim = self._vlim[i]
+        self._acc_v[i] = v if v < vlim else vlim
+        self._cand_k[i] = -1
+        owed[i] -= 1
+        rx_n[i] = 0
+        self._acc_k[i] = k
+        self._acc_q[i] = q
+        self._pos_raw[i] = pos
+        self.q[i] = q
+        self.qd[i] = qd
+        self.fresh[i] = True
+
+    def _set_acc_v(self, i: int, qd: float, vq: float) -> None:
+        """The speed the next TPDO1's bound assumes: the larger of the velocity reported and
+        the one of the last two positions (a velocity sensor fault must not narrow it), capped
+        at the speed bound."""
+        v = qd if qd >= 0.0 else -qd
+        w = vq if vq >= 0.0 else -vq
+        if w > v:
+            v = w
+        vlim = self._vlim[i]
+        self._acc_v[i] = v if v < vlim else vlim
+
+    def _reject(self, i: int, k: int, q: float, qd: float, pos: int) -> None:
+        """A TPDO1 not used (implausible): counted, and the candidate track it may start or
+        continue (see _on_tpdo1)."""
+        self.implausible[i] += 1
+        kc = self._cand_k[i]
+        if kc == k:  # two in one interval: at least one is not the drive's
+            self._cand_n[i] = 0
+        elif kc == k - 1 and self._cand_n[i] and self._plausible(
+                i, q, qd, self._cand_q[i], abs(self._cand_qd[i]), 1):
+            self._cand_n[i] += 1
+            self._cand_vq[i] = (q - self._cand_q[i]) / self._dt
+        else:
+            self._cand_n[i] = 1
+        self._cand_k[i] = k
+        self._cand_q[i] = q
+        self._cand_qd[i] = qd
+        self._cand_pos[i] = pos
+
+    def _retrack(self, i: int) -> None:
+        """The candidate track is the drive's (see _on_tpdo1): its last frame is this SYNC's."""
+        k = self.k
+        q = self._cand_q[i]
+        qd = self.qd[i] = self._cand_qd[i]
+        self._set_acc_v(i, qd, self._cand_vq[i])  # along the new track, not across the jump
+        self._cand_k[i] = -1
+        self._cand_n[i] = 0
+        self._owed[i] -= 1
+        self._rx_n[i] = 0
+        self._acc_k[i] = k
+        self._acc_q[i] = q
+        self._pos_raw[i] = self._cand_pos[i]
+        self.q[i] = q
+        self.fresh[i] = True
+
+    def _plausible(self, i: int, q: float, qd: float, q0: float, v0: float, n: int) -> bool:
+        """|q - q0| <= v0 t + a_max t^2 / 2 + PLAUSIBLE_COUNTS counts over t = n periods (v0
+        capped at the speed bound), and |qd| within the speed bound."""
+        vlim = self._vlim[i]
+        if not -vlim <= qd <= vlim:
+            return False
+        t = n * self._dt
+        v = v0 if v0 < vlim else vlim
+        dq = q - q0
+        return -(bound := v * t + 0.5 * self._accel[i] * t * t + self._margin[i]) <= dq <= bound
 
     def _on_state(self, i: int, st: State | None) -> None:
         self._state[i] = st
@@ -436,6 +689,9 @@ class Cia402Master:
         own cycles: no gap in the SYNCs between the walk and the first controlled cycle).
         MasterError naming node, step and object on any failure; the drives are left disabled.
         """
+        # before anything is sent, so a refusal sends nothing either (no NMT to the drives
+        # another master runs)
+        self._no_other_master()
         try:
             return self._start(enable)
         except MasterError:
@@ -452,6 +708,7 @@ class Cia402Master:
                                "SDO answers to one request")
         for node in self.nodes:
             layouts = self._configure(node)
+        self._set_accel()
         self.load = bus_load(pdo_frame_rates(layouts, len(self.nodes), cfg.cycle,
                                              heartbeat_ms=cfg.heartbeat_ms), cfg.bus.bitrate)
         if self._report is not None:
@@ -470,7 +727,49 @@ class Cia402Master:
             self.sync()
         if self._phase != _ENABLED:
             raise MasterError(self._cause or "enable: the walk to OPERATION ENABLED stopped")
+        # What happens between start() and the first cycle is not seen here (a simulation
+        # restarting its physics, a brake released): the TPDO1 check starts afresh then.
+        for i in range(len(self.nodes)):
+            self._acc_k[i] = -1
+            self._cand_k[i] = -1
         return self.load
+
+    def _no_other_master(self) -> None:
+        """Before this master sends anything: listen max(3 SYNC periods, OTHER_MASTER_LISTEN_S)
+        for frames only a master sends (NMT, SYNC, SDO requests and RPDOs to our nodes, the
+        RPDO ids from the EDS); every one heard is someone else's (nothing of ours to echo
+        yet). MasterError naming what was heard: a second master's NMT reset would quick-stop
+        the drives the first one controls."""
+        names: dict[int, str] = {NMT: "NMT", SYNC: "SYNC"}
+        for node in self.nodes:
+            d = self.dictionaries[node]
+            names[SDO_RX + node] = f"SDO request to node {node}"
+            for comm in (RPDO_COMM, RPDO_COMM + 1):
+                try:
+                    cob = int(d.default(comm, 1)) & 0x7FF
+                except (KeyError, TypeError, ValueError):
+                    continue
+                names[cob] = f"RPDO to node {node}"
+        heard: dict[int, int] = {}
+        seconds = max(3.0 * self.config.cycle, OTHER_MASTER_LISTEN_S)
+        end = time.monotonic() + seconds
+        while True:  # lockstep: what is on the bus now (the pump is the drives', not others')
+            left = 0.0 if self._pump is not None else end - time.monotonic()
+            msg = self.bus.recv(left if left > 0.0 else 0.0)
+            if msg is None:
+                if self._pump is not None or time.monotonic() >= end:
+                    break
+                continue
+            cob = msg.arbitration_id
+            if (not msg.is_error_frame and not msg.is_remote_frame and not msg.is_extended_id
+                    and cob in names):
+                heard[cob] = heard.get(cob, 0) + 1
+        if heard:
+            ms = round(seconds * 1e3)
+            parts = [f"{names[c]} seen (0x{c:03X}, {n} frame{'s' if n != 1 else ''} in {ms} ms)"
+                     for c, n in sorted(heard.items(),  # NMT and SYNC first: a master's own
+                                        key=lambda x: (x[0] > SYNC, -x[1], x[0]))[:3]]
+            raise MasterError("another master on the bus: " + "; ".join(parts))
 
     def _boot(self) -> None:
         """NMT reset communication; every node must send exactly one boot-up.
@@ -523,6 +822,28 @@ class Cia402Master:
                 raise MasterError(f"node {node}, {step}, {obj}: {counts[i] + (expected == 0)} "
                                   f"{what}: two devices answer as node {node}")
 
+    def _set_accel(self) -> None:
+        """The acceleration bound of the TPDO1 check per node (node id = axis)."""
+        a = self.config.accel_max
+        if a is not None:
+            for i in range(len(self._accel)):
+                self._accel[i] = a
+            return
+        tau = [0.0, 0.0, 0.0]
+        for node, sc in self.scaling.items():
+            d = self.dictionaries[node]
+            try:
+                per_mille = max(1000, int(d.default(0x6072, 0)))
+            except (KeyError, TypeError, ValueError):
+                per_mille = 1000
+            if 1 <= node <= 3:
+                tau[node - 1] = sc.rated_torque_mnm * 1e-3 * per_mille / 1000
+        for j in range(3):  # an axis without a drive here: as strong as the strongest
+            tau[j] = tau[j] or max(tau)
+        bound = _accel_bound_cached(tuple(tau))
+        for i, node in enumerate(self.nodes):
+            self._accel[i] = bound[node - 1] if 1 <= node <= 3 else max(bound)
+
     def _identify(self, node: int) -> None:
         want = self.dictionaries[node].default(0x1000, 0)
         got = self.sdo_read(node, 0x1000, 0, "identify")
@@ -549,11 +870,24 @@ class Cia402Master:
         self._pos_f[i] = sc.rad_per_count
         self._vel_f[i] = sc.rad_s_per_unit
         self._nm_per[i] = 1e6 / sc.rated_torque_mnm
+        self._margin[i] = PLAUSIBLE_COUNTS * sc.rad_per_count
+        try:  # the drive faults beyond its maximum speed; twice that is no measurement
+            self._vlim[i] = 2.0 * float(self.dictionaries[node].default(0x2020, 1))
+        except (KeyError, TypeError, ValueError):
+            self._vlim[i] = math.inf
+        self._acc_k[i] = -1
+        self._cand_k[i] = -1
         w = self.sdo_write
         w(node, 0x1006, 0, round(cfg.cycle * 1e6), "configure")
         if not cfg.sync_watchdog:
             w(node, 0x2031, 0, 0, "configure")
         w(node, 0x1017, 0, cfg.heartbeat_ms, "configure")
+        # a quick stop ramps down on the drive's quick-stop torque, then disables (never assumed)
+        w(node, 0x605A, 0, QuickStop.QUICK_STOP_RAMP, "configure")
+        if (0x2050, 2) in self.dictionaries[node].entries:
+            # the holding brake lets go only once every drive follows the cycle's torques
+            # (the last one's TPDO2 reports it up to its inhibit time later)
+            w(node, 0x2050, 2, BRAKE_RELEASE_MS, "configure")
         layouts = self._map_pdos(node)
         w(node, 0x6060, 0, cfg.mode, "mode")
         shown = self.sdo_read(node, 0x6061, 0, "mode")
@@ -625,7 +959,7 @@ class Cia402Master:
                     self._cw[i] = _CW_DISABLE
                 self._phase = _DISABLED
                 self._send_rpdos()
-                self._tx(self._sync)
+                self._send_sync()
                 self._drain()
             self._send(NMT, bytes((NmtCommand.PRE_OPERATIONAL, 0)))
             self._drain()
@@ -641,6 +975,34 @@ class Cia402Master:
         """None while all is well, else the first cause seen (latched until ``enable``)."""
         return self._cause
 
+    def bus_counts(self) -> dict[str, object]:
+        """The frames that could not be the drives' since the start (status): per node (in the
+        order of ``nodes``) the TPDO1s not used as implausible or duplicate, the boot-ups of a
+        node that went on sending, the contradicting heartbeats; the foreign SYNCs. Any
+        thread (copies of lists of ints)."""
+        return {"nodes": list(self.nodes), "implausible": list(self.implausible),
+                "duplicate": list(self.duplicate), "spoofed_boot": list(self.spoofed_boot),
+                "heartbeat": list(self.hb_contradiction), "foreign_sync": self.foreign_sync}
+
+    def bus_report(self) -> list[tuple[str, int | None, int, int]]:
+        """What was counted since the last call: (what, node or None for SYNC, count since,
+        total) per counter that changed (BUS_COUNTERS, "foreign_sync"); empty if nothing. For
+        the cycle's once-a-second ``bus_spoof`` events; O(nodes), allocates only the list."""
+        out: list[tuple[str, int | None, int, int]] = []
+        for what, counts in (("implausible", self.implausible), ("duplicate", self.duplicate),
+                             ("spoofed_boot", self.spoofed_boot),
+                             ("heartbeat", self.hb_contradiction)):
+            seen = self._reported[what]
+            for i, c in enumerate(counts):
+                if c != seen[i]:
+                    out.append((what, self.nodes[i], c - seen[i], c))
+                    seen[i] = c
+        c = self.foreign_sync
+        if c != self._reported_sync:
+            out.append(("foreign_sync", None, c - self._reported_sync, c))
+            self._reported_sync = c
+        return out
+
     @property
     def enabled(self) -> bool:
         """Every drive in OPERATION ENABLED and following the targets sent."""
@@ -650,6 +1012,12 @@ class Cia402Master:
             if st is not State.OPERATION_ENABLED:
                 return False
         return True
+
+    @property
+    def disabled(self) -> bool:
+        """Every drive's power stage off as far as the statuswords say (a quick stop's ramps
+        ended, their holding brakes engaged), or nothing started."""
+        return self._phase == _DISABLED or self._phase == _OFF
 
     def drive_states(self) -> tuple[str, ...]:
         """The CiA-402 state per node from its last statusword; "UNKNOWN (heartbeat lost)"
@@ -667,22 +1035,34 @@ class Cia402Master:
 
     def enable(self) -> None:
         """Fault reset, re-configuration of drives that booted again, the walk to OPERATION
-        ENABLED, progressing with each ``sync``. Never raises: a failure becomes the cause."""
+        ENABLED, progressing with each ``sync``. Never raises: a failure becomes the cause,
+        and ``enable_error`` too (None when the part done here succeeded)."""
+        self.enable_error = None
         if self._phase == _OFF or self._phase == _ENABLING or (
                 self._cause is None and self.enabled):
             return
         self._cause = None
         for i in range(len(self._miss_run)):
             self._miss_run[i] = 0
+            if self._boot_k[i] >= 0:  # not yet judged: taken for a restart (re-configured)
+                self._restarted(i)
+        self._cause = None
+        self._configuring = True
         try:
             for node in sorted(self._rebooted):
+                # PRE-OPERATIONAL first: a drive taken for restarted that was not (a boot-up
+                # spoofed or glitched) is still OPERATIONAL, where its PDOs cannot be re-mapped
+                self._send(NMT, bytes((NmtCommand.PRE_OPERATIONAL, node)))
                 self._identify(node)
                 self._configure(node)
                 self._send(NMT, bytes((NmtCommand.START, node)))
                 self._rebooted.discard(node)
+                self._hb_t[self._index[node]] = self.now()
         except MasterError as exc:
-            self._cause = str(exc)
+            self._cause = self.enable_error = str(exc)
             return
+        finally:
+            self._configuring = False
         self._begin_walk()
 
     def _begin_walk(self) -> None:
@@ -763,12 +1143,19 @@ class Cia402Master:
         fresh = self.fresh
         true_fresh = self._true_fresh
         truth = self.config.truth_pdo
+        owed = self._owed
+        owed_max = self._owed_max
+        run = self._miss_run
         for i in range(len(fresh)):
             fresh[i] = False
+            if run[i] == 0 and owed[i] >= 2:
+                owed[i] -= 1  # answered last time, still owing more: one lost, forgiven
+            if owed[i] < owed_max:
+                owed[i] += 1
             if truth:
                 true_fresh[i] = False
         self.k += 1
-        self._tx(self._sync)
+        self._send_sync()
         if self._pump is not None:
             self._pump()
             while (msg := recv(0.0)) is not None:
@@ -796,6 +1183,12 @@ class Cia402Master:
             limit = max(limit, math.ceil(ENABLE_GRACE_S / self.config.cycle - 1e-9))
         hb_limit = self._hb_limit
         now = self.now() if hb_limit and watching else 0.0
+        k = self.k
+        for i, kb in enumerate(self._boot_k):
+            if kb >= 0 and k - kb >= BOOT_WINDOW:
+                self._restarted(i)
+            if self._cand_n[i] >= 2 and self._cand_k[i] == k and not fresh[i]:
+                self._retrack(i)
         for i, ok in enumerate(fresh):
             if ok:
                 run[i] = 0
@@ -867,10 +1260,25 @@ class Cia402Master:
             self._tx(msg)
 
     def shutdown(self) -> None:
-        """Zero torque, disable voltage (drives to SWITCH ON DISABLED), one cycle, then NMT
-        pre-operational."""
+        """Drives still enabled (the cycle did not stop them): a CiA-402 quick stop, its ramp
+        (0x605A quick stop ramp, the drive's quick-stop torque) followed cycle by cycle for at
+        most SHUTDOWN_RAMP_S; then zero torque, disable voltage (drives to SWITCH ON DISABLED,
+        their holding brakes engaged), one cycle, then NMT pre-operational."""
         if self._phase == _OFF and not self._tpdo1:
             return
+        if self._phase in (_ENABLING, _ENABLED, _STOPPING):
+            self.quick_stop()
+            period = self.config.cycle
+            pace = 0.8 * period  # a little early: the drives' SYNC watchdog keeps its margin
+            t_next = time.monotonic()
+            for _ in range(math.ceil(SHUTDOWN_RAMP_S / pace)):
+                if self._phase != _STOPPING:
+                    break
+                self._send_rpdos()
+                self.sync()
+                if self._pump is None:  # the drives' SYNC rate (their SYNC watchdog)
+                    t_next += pace
+                    time.sleep(max(0.0, t_next - time.monotonic()))
         for i in range(len(self._cw)):
             self._cw[i] = _CW_DISABLE
         self._phase = _DISABLED

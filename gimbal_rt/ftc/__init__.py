@@ -6,8 +6,13 @@ Nothing here computes torques or touches a bus.
 """
 
 from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
-from gimbal_rt.ftc.observer import FullObserver, PositionObserver, discretize_observer
+from gimbal_rt.ftc.observer import (
+    DisturbanceObserver,
+    FullObserver,
+    PositionObserver,
+    discretize_observer,
+)
 from gimbal_rt.ftc.pipeline import FtcAxis, FtcConfig, FtcPipeline
 
-__all__ = ["FaultPinv", "FaultRls", "FtcAxis", "FtcConfig", "FtcPipeline", "FullObserver",
-           "PositionObserver", "discretize_observer"]
+__all__ = ["DisturbanceObserver", "FaultPinv", "FaultRls", "FtcAxis", "FtcConfig", "FtcPipeline",
+           "FullObserver", "PositionObserver", "discretize_observer"]

@@ -55,6 +55,10 @@ after ``healthy_min`` of them, compares the weighted squared residual of (1, 0) 
 its estimate: if (1, 0) is no worse by more than ``healthy``^2 per sample, the sensor is
 healthy and the episode ends (``healthy_snaps`` counts these). A real fault is never taken for
 healthy this way: the regressor is the fault-free estimate, so y - x is the fault itself.
+
+Independent evidence (``update(..., evidence=False)``): the caller may say that the sensor is
+consistent by other means (the pipeline's kinematic gate); then a residual above the gate
+neither opens nor prolongs an episode. ``episodes`` counts the episodes opened since reset.
 """
 
 from __future__ import annotations
@@ -78,7 +82,7 @@ class FaultRls:
                  "updates", "threshold", "hold", "_left", "residual", "_reset_stiffness",
                  "snap_gamma", "snap_offset", "span", "max_hold", "_xmin", "_xmax", "_ident",
                  "_age", "_quiet", "healthy", "healthy_min", "healthy_snaps", "_n", "_sx",
-                 "_sy", "_sxx", "_sxy", "_syy", "_shh", "_s1")
+                 "_sy", "_sxx", "_sxy", "_syy", "_shh", "_s1", "episodes")
 
     def __init__(self, forgetting: float, r0_gamma: float, r0_offset: float = 1e-6,
                  gamma_bounds: tuple[float, float] = (0.1, 10.0), threshold: float = 0.0,
@@ -123,6 +127,7 @@ class FaultRls:
         self._a = self._b = self._c = 0.0
         self._left = 0
         self.updates = 0
+        self.episodes = 0
         self.reset()
 
     def reset(self, gamma: float = 1.0, offset: float = 0.0) -> None:
@@ -139,6 +144,7 @@ class FaultRls:
         self.residual = 0.0
         self.updates = 0
         self.healthy_snaps = 0
+        self.episodes = 0
 
     @property
     def information(self) -> tuple[float, float, float]:
@@ -177,17 +183,21 @@ class FaultRls:
         self.healthy_snaps += 1
         return True
 
-    def update(self, x: float, y: float) -> None:
+    def update(self, x: float, y: float, evidence: bool = True) -> None:
+        """One sample (x fault-free, y the reading). ``evidence`` False: a residual above the
+        gate neither opens nor prolongs an episode (the caller has independent evidence that
+        the sensor is consistent, e.g. with the other sensor of its axis)."""
         lam = self.lam
         e = y - self.gamma * x - self.offset
         self.residual = e
-        if e > self.threshold or e < -self.threshold:
+        if evidence and (e > self.threshold or e < -self.threshold):
             # A new change: no episode open, or (with the excitation-aware hold, where an
             # episode can outlast a fault) a residual back above the gate after a quiet memory.
             fresh = self._left <= 0 or (self.span > 0.0 and self._quiet * (1.0 - lam) >= 1.0)
             self._quiet = 0
             self._left = self.hold + 1
             if fresh:
+                self.episodes += 1
                 # A new fault: what was learnt before it describes the old sensor, forget it
                 # (covariance reset), and leave out this sample: its block may straddle the
                 # change, and a half-faulty mean tilts the first fits. The fresh start is
@@ -252,7 +262,7 @@ class FaultPinv:
     """
 
     __slots__ = ("gamma", "offset", "_xs", "_ys", "_i", "_n", "_sx", "_sy", "_sxx", "_sxy",
-                 "gmin", "gmax", "updates", "healthy_snaps")
+                 "gmin", "gmax", "updates", "healthy_snaps", "episodes", "active")
 
     def __init__(self, window: int = 10, gamma_bounds: tuple[float, float] = (0.1, 10.0)) -> None:
         if window < 1:
@@ -266,6 +276,8 @@ class FaultPinv:
         self._sx = self._sy = self._sxx = self._sxy = 0.0
         self.updates = 0
         self.healthy_snaps = 0  # no healthy test here (the interface of FaultRls)
+        self.episodes = 0  # no episodes either: it adapts all the time
+        self.active = True
 
     def reset(self, gamma: float = 1.0, offset: float = 0.0) -> None:
         self.gamma, self.offset = float(gamma), float(offset)
@@ -276,7 +288,8 @@ class FaultPinv:
         self._sx = self._sy = self._sxx = self._sxy = 0.0
         self.updates = 0
 
-    def update(self, x: float, y: float) -> None:
+    def update(self, x: float, y: float, evidence: bool = True) -> None:
+        """One sample; ``evidence`` is ignored (this estimator has no gate)."""
         m = len(self._xs)
         i = self._i
         if self._n == m:  # drop the oldest sample

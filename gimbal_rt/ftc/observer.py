@@ -26,11 +26,13 @@ from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg
+import scipy.signal
 from numpy.typing import NDArray
 
 from gimbal_rt.synthesis.gains import ObserverLink
 
-__all__ = ["discretize_observer", "FullObserver", "PositionObserver", "DiscreteMatrices",
+__all__ = ["discretize_observer", "FullObserver", "PositionObserver", "DisturbanceObserver",
+           "DiscreteMatrices",
            "gravity_function", "spectral_radius"]
 
 FloatArray = NDArray[np.float64]
@@ -177,6 +179,89 @@ class PositionObserver:
         q, v = self.q, self.v
         self.q = a0 * q + a1 * v + a2 * u + a3 * g0 + a4 * g1 + a5 * y0 + a6 * y1
         self.v = b0 * q + b1 * v + b2 * u + b3 * g0 + b4 * g1 + b5 * y0 + b6 * y1
+
+
+def _disturbance_rows(a3: FloatArray, b3: FloatArray, e_g: FloatArray, lvec: FloatArray,
+                      dt: float) -> tuple[tuple[float, ...], ...]:
+    """Rows (q, v, tau, u, g0, g1, y0, y1) of x' = (A - L C) x + B u + e_g a_g + L y, C = [1 0 0],
+    discretised exactly (u by ZOH, a_g and y by FOH)."""
+    c = np.array([[1.0, 0.0, 0.0]])
+    lm = lvec.reshape(3, 1)
+    phi, gu, w0, w1 = discretize_observer(a3 - lm @ c, b3, np.hstack([e_g, lm]), dt)
+    return tuple(tuple(float(x) for x in (phi[i, 0], phi[i, 1], phi[i, 2], gu[i], w0[i, 0],
+                                          w1[i, 0], w0[i, 1], w1[i, 1])) for i in range(3))
+
+
+class DisturbanceObserver:
+    """Observer of (q, v, tau_d) from one position input, tau_d a torque the model lacks.
+
+    The plant is not the model (docs/ftc.md): its inertia, friction and gravity differ, and the
+    thesis' observers (velocity row of L ~ 0) turn that into q_hat errors of tenths of a radian.
+    Here the model gets a disturbance torque state, tau_d' = 0, and two gain sets, chosen by the
+    caller each cycle (``tracking``):
+    - tracking (the sensors are trusted): L places the three error poles at ``poles`` (plant-
+      independent, rad/s): tau_d absorbs the model's error, q_hat follows the sensor closely;
+    - holding (a sensor is suspect): tau_d is frozen at what it learnt and (q, v) are corrected
+      with the thesis' slow gain ``l_hold`` (the memory the fault estimators compare with).
+    :meth:`coast` runs the model with the frozen tau_d alone. Same call signatures as
+    :class:`FullObserver` (the velocity inputs are ignored: a velocity fault must not leak into
+    the position estimate) and :class:`PositionObserver`.
+    """
+
+    __slots__ = ("q", "v", "tau", "_t", "_h", "_m", "gravity_input", "tracking", "dq", "dv",
+                 "track_poles")
+
+    def __init__(self, link: ObserverLink, poles: tuple[float, float, float],
+                 l_hold: tuple[float, float], dt: float = 1e-3) -> None:
+        if link.model == "lpv-theta2":
+            raise ValueError("observer model 'lpv-theta2' is not supported by the disturbance "
+                             "observer")
+        a = np.asarray(link.a, dtype=float)
+        b = float(link.b)
+        a3 = np.zeros((3, 3))
+        a3[:2, :2] = a
+        a3[1, 2] = b
+        b3 = np.array([0.0, b, 0.0])
+        e_g = np.array([[0.0], [1.0 if link.gravity_input else 0.0], [0.0]])
+        c = np.array([[1.0, 0.0, 0.0]])
+        placed = scipy.signal.place_poles(a3.T, c.T, [-abs(p) for p in poles])
+        self._t = _disturbance_rows(a3, b3, e_g, np.asarray(placed.gain_matrix).reshape(3), dt)
+        self._h = _disturbance_rows(a3, b3, e_g, -np.array([l_hold[0], l_hold[1], 0.0]), dt)
+        self._m = _disturbance_rows(a3, b3, e_g, np.zeros(3), dt)
+        self.track_poles = np.linalg.eigvals(a3 - np.asarray(placed.gain_matrix).reshape(3, 1) @ c)
+        self.gravity_input = bool(link.gravity_input)
+        self.tracking = True
+        self.q = self.v = self.tau = 0.0
+        self.dq = self.dv = 0.0
+
+    def reset(self, q: float, v: float) -> None:
+        self.q = float(q)
+        self.v = float(v)
+        self.tau = 0.0
+
+    def _advance(self, rows: tuple[tuple[float, ...], ...], u: float, g0: float, g1: float,
+                 y0: float, y1: float) -> None:
+        q, v, t = self.q, self.v, self.tau
+        r0, r1, r2 = rows
+        self.q = r0[0] * q + r0[1] * v + r0[2] * t + r0[3] * u + r0[4] * g0 + r0[5] * g1 + \
+            r0[6] * y0 + r0[7] * y1
+        self.v = r1[0] * q + r1[1] * v + r1[2] * t + r1[3] * u + r1[4] * g0 + r1[5] * g1 + \
+            r1[6] * y0 + r1[7] * y1
+        self.tau = r2[0] * q + r2[1] * v + r2[2] * t + r2[3] * u + r2[4] * g0 + r2[5] * g1 + \
+            r2[6] * y0 + r2[7] * y1
+
+    def step(self, u: float, g0: float, g1: float, y0: float, y1: float, _v0: float = 0.0,
+             _v1: float = 0.0) -> None:
+        """One cycle with the position input from y0 (t_{k-1}) to y1 (t_k)."""
+        self._advance(self._t if self.tracking else self._h, u, g0, g1, y0, y1)
+
+    def step_tracked(self, u: float, g0: float, g1: float, y0: float, y1: float, v0: float,
+                     v1: float) -> None:
+        """:meth:`step` (tau_d already carries the mean correction: ``dq``, ``dv`` stay 0)."""
+        self.step(u, g0, g1, y0, y1)
+
+    def coast(self, u: float, g0: float, g1: float) -> None:
+        self._advance(self._m, u, g0, g1, 0.0, 0.0)
 
 
 def gravity_function(link: ObserverLink, accel: Callable[[float], float]) -> Callable[[float],

@@ -8,7 +8,19 @@ Owns the wiring of virtual sensors, observers and fault estimators for the six s
     observer C = [1 0] (velocity path, Section 5.3) <- u, q_hat        ->  qd_hat (fault-free qd)
     estimator of the position sensor  <- (q_hat,  y_q)  -> gamma_q,  f_q
     estimator of the velocity sensor  <- (qd_hat, y_qd) -> gamma_qd, f_qd
-    the controller closes its loop on q_hat and yv_qd.
+    the controller closes its loop on q_hat and yv_qd (on yv_q instead while the axis is quiet).
+
+Plants that are not the model (docs/ftc.md): the observers' model error is not a sensor fault,
+and only kinematics (q' = qd) holds on every plant. So an episode may open, and a coast start,
+only while the two virtual sensors of the axis disagree on kinematics (``kinematic_gate``: the
+leaky residual sum((y_q,k - y_q,k-1) / gamma_q - dt yv_qd,k), quantisation and noise only on
+healthy sensors since the velocity is a count difference over the same cycle), and for
+``kinematic_hold`` after; and while nothing is suspected (no evidence, no open position
+episode, no coast) the loop closes on the virtual position sensor, not on q_hat, which carries
+the model's error (``loop_on_sensor``; back from q_hat over ``loop_blend``). With healthy
+sensors the FTC then gives the controller exactly the raw sensors, whatever the plant.
+``observer = "disturbance"`` (observer.DisturbanceObserver, not the default) replaces both
+observers by position-input ones with a disturbance torque learnt while the axis is quiet.
 
 The velocity observer is fed with the fault-free q_hat, not with the position sensor, so that a
 position fault cannot leak into the velocity estimate (thesis 5.3). Must not compute torques and
@@ -83,14 +95,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
-from gimbal_rt.ftc.observer import FullObserver, PositionObserver
-from gimbal_rt.model._generated import coriolis_matrix as _coriolis
-from gimbal_rt.model._generated import mass_matrix as _mass
+from gimbal_rt.ftc.observer import DisturbanceObserver, FullObserver, PositionObserver
+from gimbal_rt.model.scalar import coriolis_matrix as _coriolis
+from gimbal_rt.model.scalar import mass_matrix as _mass
 from gimbal_rt.synthesis.gains import ObserverGains
 
 __all__ = ["FtcConfig", "FtcAxis", "FtcPipeline", "ESTIMATORS"]
 
 ESTIMATORS = ("rls", "pinv")
+OBSERVERS = ("disturbance", "thesis")
 
 
 @dataclass(frozen=True)
@@ -132,6 +145,18 @@ class FtcConfig:
     schedule_input: bool = True  # observers' input gain b_i(q_hat) = 1 / B_ii(q_hat)
     coriolis: bool = True  # and the Coriolis diagonal c_ii(q_hat, qd_hat) qd_hat_i as a known
     #                        input (only with schedule_input)
+    observer: str = "thesis"  # "disturbance": position-input observers with a disturbance torque
+    #                         that learns the model's error while the sensors are trusted;
+    #                         "thesis": Eq 5.19/5.26's observers as synthesised
+    observer_bandwidth: float = 20.0  # rad/s: tracking poles at 0.75, 1, 1.25 x this
+    kinematic_gate: float = 5e-4  # rad: a fault episode may open (and a coast start) only
+    #                               while the two virtual sensors of the axis disagree by
+    #                               this much on kinematics (q' = qd); 0: the thesis' gate only
+    kinematic_memory: float = 0.1  # s: leak of that kinematic residual
+    kinematic_hold: float = 0.5  # s the kinematic evidence lasts after its residual fell back
+    loop_on_sensor: bool = True  # close the loop on the virtual position sensor while the
+    #                              axis is quiet (no evidence, episode or coast), on q_hat else
+    loop_blend: float = 0.2  # s over which the loop goes back from q_hat to the sensor
     pinv_window: int = 10  # n of Eq 5.5
     residual_threshold: float = 0.03  # Eq 5.8: |gamma - 1| below which the sensor is trusted
     gamma_min: float = 0.1
@@ -139,10 +164,14 @@ class FtcConfig:
     dt: float = 1e-3
 
     def __post_init__(self) -> None:
+        if self.observer not in OBSERVERS:
+            raise ValueError(f"ftc.observer: expected one of {', '.join(OBSERVERS)}, "
+                             f"got {self.observer!r}")
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"ftc.estimator: expected one of {', '.join(ESTIMATORS)}, "
                              f"got {self.estimator!r}")
-        for name in ("compensate", "schedule_input", "coriolis", "coast_gravity"):
+        for name in ("compensate", "schedule_input", "coriolis", "coast_gravity",
+                     "loop_on_sensor"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ftc.{name}: expected true or false, got {getattr(self, name)!r}")
         if isinstance(self.decimation, bool) or not isinstance(self.decimation, int) or not (
@@ -155,7 +184,8 @@ class FtcConfig:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"ftc.{name}: expected a finite number, got {v!r}")
             if name in ("grace", "coast", "span_position", "span_velocity", "max_hold",
-                        "coast_bias", "healthy_position", "healthy_velocity"):
+                        "coast_bias", "healthy_position", "healthy_velocity",
+                        "kinematic_gate", "kinematic_hold", "loop_blend"):
                 if v < 0.0:
                     raise ValueError(f"ftc.{name}: expected >= 0, got {v}")
             elif v <= 0.0:
@@ -199,13 +229,26 @@ class FtcAxis:
                  "_ph_v", "_grace", "_comp", "_thr", "_dt", "k", "q_ctrl", "v_ctrl", "q_hat",
                  "qd_hat", "yv_q", "yv_qd", "_coast_n", "_coast", "_above", "_thr_q", "_p",
                  "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active", "damping", "b", "_hsnap",
-                 "_cb", "_cq", "_cv", "_coast_grav")
+                 "_cb", "_cq", "_cv", "_coast_grav", "_kg", "_klam", "_kn", "_kin",
+                 "kin_residual", "_yq_prev", "_los", "_w", "_wstep", "_dist")
 
     def __init__(self, observers: ObserverGains, link: int, config: FtcConfig,
                  gravity_accel: Callable[[float], float]) -> None:
         ol = observers.link(link)
-        self.full = FullObserver(ol, config.dt)
-        self.pos = PositionObserver(ol, config.dt)
+        self._dist = config.observer == "disturbance"
+        self.full: FullObserver | DisturbanceObserver
+        self.pos: PositionObserver | DisturbanceObserver
+        if self._dist:
+            bw = config.observer_bandwidth
+            poles = (0.75 * bw, bw, 1.25 * bw)
+            lf = ol.l_full
+            self.full = DisturbanceObserver(ol, poles, (float(lf[0][0]), float(lf[1][0])),
+                                            config.dt)
+            lp = ol.l_position
+            self.pos = DisturbanceObserver(ol, poles, (float(lp[0]), float(lp[1])), config.dt)
+        else:
+            self.full = FullObserver(ol, config.dt)
+            self.pos = PositionObserver(ol, config.dt)
         self._grav_f = gravity_accel if self.full.gravity_input else _zero
         self._grav_p = gravity_accel if self.pos.gravity_input else _zero
         bounds = (config.gamma_min, config.gamma_max)
@@ -243,6 +286,16 @@ class FtcAxis:
         self._cq = self._cv = 0.0
         self._coast_grav = config.coast_gravity
         self._dt = config.dt
+        # Kinematic consistency of the two virtual sensors (q' = qd holds on every plant).
+        self._kg = config.kinematic_gate
+        self._klam = math.exp(-config.dt / config.kinematic_memory)
+        self._kn = round(config.kinematic_hold / config.dt)
+        self._kin = 0
+        self.kin_residual = 0.0
+        self._yq_prev = 0.0
+        self._los = config.loop_on_sensor
+        self._w = 1.0  # weight of the virtual sensor in the loop (1 - weight of q_hat)
+        self._wstep = config.dt / config.loop_blend if config.loop_blend > 0.0 else 1.0
         # The model's input gain and its damping per unit torque (A22 = -b d): with the input
         # gain scheduled, b(q) (u - d v) keeps the model's steady velocity u / d.
         self.b = float(ol.b)
@@ -279,6 +332,9 @@ class FtcAxis:
         self._above = False
         self._hsnap = 0
         self._cq = self._cv = 0.0
+        self._kin = 0
+        self.kin_residual = 0.0
+        self._w = 1.0
         self.est_q.reset()
         self.est_qd.reset()
         self._nq = self._nv = 0
@@ -307,6 +363,23 @@ class FtcAxis:
                 vv = yv
         k = self.k
         p = self._p
+        # Kinematic consistency of the virtual sensors under the current estimates: the
+        # position reading's increment against the velocity reading (a count difference over
+        # the same cycle), leaky. On healthy sensors it is quantisation and noise only,
+        # whatever the plant: the model (and its error) does not enter.
+        kg = self._kg
+        kr = (self._klam * self.kin_residual + (yq - self._yq_prev) / eq.gamma - self._dt * vv
+              if k > 0 else 0.0)
+        self._yq_prev = yq
+        self.kin_residual = kr
+        if kg > 0.0:
+            if kr > kg or kr < -kg:
+                self._kin = self._kn
+            elif self._kin > 0:
+                self._kin -= 1
+            evidence = self._kin > 0
+        else:
+            evidence = True
         gf = self._grav_f(vq)
         full, pos = self.full, self.pos
         if k == 0:
@@ -323,9 +396,14 @@ class FtcAxis:
                 # observer away from its sensor for longer than one coast.
                 res = yq - eq.gamma * (full.q + full.v * self._dt) - eq.offset
                 above = res > self._thr_q or res < -self._thr_q
-                if above and not self._above:
+                if above and not self._above and evidence:
                     self._coast = self._coast_n
                 self._above = above
+            if self._dist:
+                # Learn the model's error only while every sensor of the axis is trusted.
+                track = self._coast == 0 and not eq.active and not ev.active and not (
+                    kg > 0.0 and self._kin > 0)
+                full.tracking = pos.tracking = track  # type: ignore[union-attr]
             d = self.damping
             uf = r * (u - (d + cq) * full.v) + d * full.v
             up = r * (u - (d + cq) * pos.v) + d * pos.v
@@ -371,7 +449,19 @@ class FtcAxis:
             self.v_ctrl = yv
             return
         self.active = True
-        self.q_ctrl = qh
+        if self._los:
+            # On the sensor while nothing says it is faulty (then the FTC costs nothing on a
+            # plant its model does not match: q_hat carries the model's error); on q_hat at
+            # once when something does, back to the sensor gradually (no torque step).
+            if self._coast == 0 and not eq.active and not (kg > 0.0 and self._kin > 0):
+                w = self._w + self._wstep
+                self._w = w if w < 1.0 else 1.0
+            else:
+                self._w = 0.0
+            w = self._w
+            self.q_ctrl = vq if w >= 1.0 else qh + w * (vq - qh)
+        else:
+            self.q_ctrl = qh
         self.v_ctrl = vv
         # Block means for the estimators, each closed at its own phase (one update per cycle).
         self._sqx += qh
@@ -385,7 +475,7 @@ class FtcAxis:
         if ph == self._ph_q:
             if self._nq == dec:
                 inv = 1.0 / dec
-                eq.update(self._sqx * inv, self._sqy * inv)
+                eq.update(self._sqx * inv, self._sqy * inv, evidence)
                 if eq.healthy_snaps != self._hsnap:
                     # The sensor was found healthy again: no reason to coast any longer.
                     self._hsnap = eq.healthy_snaps
@@ -395,7 +485,7 @@ class FtcAxis:
         if ph == self._ph_v:
             if self._nv == dec:
                 inv = 1.0 / dec
-                ev.update(self._svx * inv, self._svy * inv)
+                ev.update(self._svx * inv, self._svy * inv, evidence)
             self._svx = self._svy = 0.0
             self._nv = 0
 

@@ -3,10 +3,14 @@
 Owns the keys of the MCAP Metadata record ``gimbal_rt`` (all values strings; JSON where noted):
 
 - ``kind``: "sim" | "service" | "replay"; ``name``; ``started_utc``;
+- ``start_unix_ns``, ``start_monotonic_ns`` (:func:`clock_origin`, added by the writer as it
+  opens each file): the wall clock (Unix ns, UTC) and CLOCK_MONOTONIC (ns) read together; they
+  map the monotonic ``wall_t`` of the bus frames to wall time (gimbal_rt.log.export);
 - ``scenario_toml`` (sim) or ``service_toml`` (service): the file's text, as run;
   ``scenario_path`` / ``service_path``: where it was;
 - ``gains_toml`` (the gains as run, in gimbal_rt.synthesis.gains' own format), ``gains_sha256``,
-  ``params_hash`` (gimbal_rt.model.GimbalParams.hash);
+  ``params_hash`` (gimbal_rt.model.GimbalParams.hash, the controller's model); ``plant_hash``
+  (sim: the simulated plant's hash, set by gimbal_rt.log.simlog; "" when unknown);
 - ``torque_quantum`` (JSON list or null), ``torque_limit`` (JSON list), ``faults`` (JSON: the
   injected sensor faults of a simulation, for the report), ``bus``, ``clock``;
 - ``versions`` (JSON: gimbal_rt, python, numpy, mcap, foxglove-sdk, python-can);
@@ -22,13 +26,15 @@ import hashlib
 import json
 import platform
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from importlib import metadata as im
 from pathlib import Path
 from typing import Any
 
-__all__ = ["versions", "gains_toml", "sim_metadata", "service_metadata", "common_metadata"]
+__all__ = ["versions", "gains_toml", "sim_metadata", "service_metadata", "common_metadata",
+           "clock_origin"]
 
 
 def versions() -> dict[str, str]:
@@ -49,6 +55,15 @@ def gains_toml(gains: Any) -> str:
         p = Path(d) / "gains.toml"
         save_gains(gains, p)
         return p.read_text()
+
+
+def clock_origin() -> dict[str, str]:
+    """``start_unix_ns`` and ``start_monotonic_ns``: both clocks read back to back (the
+    monotonic one between two wall readings, so the pair is off by at most half their gap)."""
+    w0 = time.time_ns()
+    mono = time.monotonic_ns()
+    w1 = time.time_ns()
+    return {"start_unix_ns": str((w0 + w1) // 2), "start_monotonic_ns": str(mono)}
 
 
 def _triple(v: Any) -> list[float] | None:

@@ -6,7 +6,7 @@ inputs back: ``q_meas`` / ``qd_meas`` per cycle, ``fresh`` False over the cycles
 the cause of a logged ``quick_stop``, ``enabled`` following the logged state changes, the
 logged truth), :func:`spec_from_log` (the CycleSpec rebuilt from the
 metadata by the same functions the run used: gimbal_rt.sim.runner.spec_from_scenario for a
-simulation, gimbal_rt.service.service.build_spec for the service, whose logged goals and
+simulation, gimbal_rt.service.spec.build_spec for the service, whose logged goals and
 commands are scheduled back into the inbox at their cycles) and :func:`replay` (the one
 :class:`gimbal_rt.cycle.Cycle` on them, lockstep; ``verify``: every row compared bit for bit
 with the log, wall-clock fields aside, the first difference raised as :class:`ReplayMismatch`
@@ -274,7 +274,7 @@ def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any
         return runner.spec_from_scenario(sc, gains, params), None
     if kind == "service":
         from gimbal_rt.service.config import config_from_dict
-        from gimbal_rt.service.service import build_spec
+        from gimbal_rt.service.spec import build_spec
 
         data = _metadata_toml(md, "service_toml", path)
         src = md.get("service_path", "config")

@@ -3,9 +3,13 @@
 Owns :func:`write_report`: DIR/index.html, self-contained (PNG plots inline as data: URIs, CSS
 inline, no script, no network): per axis reference vs measured vs estimated (vs truth in a
 simulation), torques against their limits, pointing error, fault estimates against the faults
-injected (from the log's metadata), wake-up lateness and compute-time histograms, an events
-table and a summary table; a progress bar on stderr while a long log is read. Must not change
-the log.
+injected (from the log's metadata), wake-up lateness and compute-time histograms, the events
+and a summary table; a progress bar on stderr while a long log is read. Events: a table of every
+kind (count, first and last time), then every event of the kinds that matter (:data:`MATTERS`:
+goals, commands, state changes, quick stops, faults, resets, enables, the log's failure) in
+full, in time order; the others (bridged, timing, drops, ...) only counted. Torque panels are
+scaled to the data, the limit drawn where it is in view and noted where it is not. Must not
+change the log.
 """
 
 from __future__ import annotations
@@ -25,11 +29,20 @@ from numpy.typing import NDArray
 
 from gimbal_rt.log.reader import LogData, read_log
 
-__all__ = ["write_report", "pointing_error_deg", "injected"]
+__all__ = ["write_report", "pointing_error_deg", "injected", "MATTERS"]
 
 _PROGRESS_MIN = 50_000  # messages: below this, reading is quick and the bar only clutters
-_MAX_EVENTS = 500
 _MAX_POINTS = 5000
+
+#: Event kinds listed one by one (gimbal_rt.cycle.events): what a person looks for in a run.
+#: Every other kind is noise at this level and only counted in the table of kinds.
+MATTERS = frozenset({
+    "goal_accepted", "goal_refused", "goal_replaced", "goal_reached", "command", "state",
+    "drive_fault", "quick_stop", "fault_reset", "enabled", "enable_failed", "log_failed"})
+
+_TAU_FLOOR = 1e-3  # N m: the half-range of a torque panel whose torques are all zero
+_TAU_MARGIN = 1.15  # the half-range over the largest |torque|
+_LIMIT_REACH = 1.5  # a limit within this many half-ranges widens the panel to show it
 
 
 def _progress_bar(label: str) -> Callable[[int, int], None]:
@@ -94,9 +107,28 @@ def _png(fig: Any) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
+def _torque_range(tau: NDArray[np.float64], limit: float | None) -> tuple[float, bool]:
+    """(half-range of one axis's torque panel, whether its limit is in view): the largest
+    |torque| with a margin, at least _TAU_FLOOR; widened to a limit that is near."""
+    v = np.abs(tau[np.isfinite(tau)])
+    peak = float(v.max()) if v.size else 0.0
+    half = max(peak * _TAU_MARGIN, _TAU_FLOOR)
+    if limit is None or not math.isfinite(limit) or limit <= 0:
+        return half, False
+    if limit <= half:
+        return half, True
+    if limit <= half * _LIMIT_REACH:
+        return limit * 1.05, True
+    return half, False
+
+
+#: A plot: id, title, base64 PNG, caption ("" none), extra attributes of its <img>.
+Figure = tuple[str, str, str, str, dict[str, str]]
+
+
 def _figures(log: LogData, faults: list[dict[str, Any]],
-             limits: list[float] | None) -> list[tuple[str, str, str]]:
-    """(id, title, base64 PNG) of every plot."""
+             limits: list[float] | None) -> list[Figure]:
+    """Every plot."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,7 +141,7 @@ def _figures(log: LogData, faults: list[dict[str, Any]],
     truth = log.field("q")[sl] if log.has("q") else np.full_like(q_ref, math.nan)
     has_truth = bool(np.isfinite(truth).any())
     tau = log.field("tau")[sl]
-    out: list[tuple[str, str, str]] = []
+    out: list[Figure] = []
 
     fig, axes = plt.subplots(3, 1, figsize=(11, 7.5), sharex=True)
     for i in range(3):
@@ -126,23 +158,37 @@ def _figures(log: LogData, faults: list[dict[str, Any]],
     fig.suptitle("Joint angles: reference, measured, estimated" +
                  (", true" if has_truth else ""))
     fig.tight_layout()
-    out.append(("tracking", "Tracking per axis", _png(fig)))
+    out.append(("tracking", "Tracking per axis", _png(fig), "", {}))
 
     fig, axes = plt.subplots(3, 1, figsize=(11, 6), sharex=True)
+    ylims: list[list[float]] = []
+    notes: list[str] = []
     for i in range(3):
         ax = axes[i]
         ax.plot(t, tau[:, i], lw=0.9, label=f"tau{i + 1}")
-        if limits is not None:
+        half, shown = _torque_range(log.field("tau")[:, i],
+                                    None if limits is None else float(limits[i]))
+        if limits is not None and shown:
             for s in (1, -1):
                 ax.axhline(s * limits[i], color="r", ls="--", lw=1,
                            label="limit" if s == 1 else None)
+        elif limits is not None:
+            ax.text(0.01, 0.92, f"limit +-{limits[i]:.3g} N m: off scale",
+                    transform=ax.transAxes, fontsize=8, color="r", va="top")
+        ax.set_ylim(-half, half)
         ax.set_ylabel("N m")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
+        lo, hi = (float(v) for v in ax.get_ylim())
+        ylims.append([lo, hi])
+        notes.append(f"axis {i + 1}: +-{hi:.3g} N m" + (
+            "" if limits is None else f", limit +-{limits[i]:.3g} N m "
+            + ("drawn" if shown else "off scale")))
     axes[2].set_xlabel("t (s)")
-    fig.suptitle("Commanded torque against its limits")
+    fig.suptitle("Commanded torque against its limits (scaled to the data)")
     fig.tight_layout()
-    out.append(("torques", "Torques", _png(fig)))
+    out.append(("torques", "Torques", _png(fig), "y ranges: " + "; ".join(notes),
+                {"data-ylim": json.dumps(ylims)}))
 
     fig, ax = plt.subplots(figsize=(11, 3.2))
     pe = pointing_error_deg(truth if has_truth else q_hat, q_ref)
@@ -152,7 +198,7 @@ def _figures(log: LogData, faults: list[dict[str, Any]],
            + " state vs at the reference")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    out.append(("pointing", "Pointing error", _png(fig)))
+    out.append(("pointing", "Pointing error", _png(fig), "", {}))
 
     est = {n: log.field(n)[sl] for n in ("gamma_q", "offset_q", "gamma_qd", "offset_qd")}
     active = bool(faults) or any(
@@ -180,7 +226,7 @@ def _figures(log: LogData, faults: list[dict[str, Any]],
         fig.suptitle("Fault estimates (RLS, thesis Eq 5.3) against the injected faults "
                      "(Eq 5.1; dotted)")
         fig.tight_layout()
-        out.append(("faults", "Fault estimates", _png(fig)))
+        out.append(("faults", "Fault estimates", _png(fig), "", {}))
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.2))
     for ax, name, what in ((axes[0], "lateness_us", "wake-up lateness"),
@@ -193,7 +239,7 @@ def _figures(log: LogData, faults: list[dict[str, Any]],
                                                                   " (not timed: lockstep)"))
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    out.append(("timing", "Timing", _png(fig)))
+    out.append(("timing", "Timing", _png(fig), "", {}))
     return out
 
 
@@ -228,11 +274,13 @@ def _summary(log: LogData, faults: list[dict[str, Any]], size: int) -> list[tupl
             if v.size and v.max() > 0:
                 rows.append((name, f"p50 {np.percentile(v, 50):.1f}, p99 "
                                    f"{np.percentile(v, 99):.1f}, max {v.max():.1f} us"))
-    kinds: dict[str, int] = {}
-    for e in log.events:
-        kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
-    rows.append(("events", ", ".join(f"{k} {n}" for k, n in sorted(kinds.items())) or "none"))
-    dropped = sum(int(e["data"].get("n", 0)) for e in log.events if e["kind"] == "log_dropped")
+    kinds = {str(e.get("kind")) for e in log.events}
+    listed = sum(1 for e in log.events if e.get("kind") in MATTERS)
+    rows.append(("events", f"{len(log.events)} of {len(kinds)} kinds, {listed} of them listed "
+                           "below (the others counted in the table of kinds)"
+                 if log.events else "none"))
+    dropped = sum(_int(e.get("data", {}).get("n", 0)) for e in log.events
+                  if e.get("kind") == "log_dropped" and isinstance(e.get("data"), dict))
     rows.append(("records dropped by the logger", str(dropped)))
     rows.append(("injected faults", str(len(faults))))
     rows.append(("messages", ", ".join(f"{k} {n}" for k, n in sorted(log.counts.items()))))
@@ -242,6 +290,60 @@ def _summary(log: LogData, faults: list[dict[str, Any]], size: int) -> list[tupl
         if key in md:
             rows.append((key, md[key]))
     return rows
+
+
+def _int(v: Any) -> int:
+    try:
+        return int(v)
+    except (TypeError, ValueError, OverflowError):
+        return 0
+
+
+def _t(ev: dict[str, Any]) -> float:
+    t = ev.get("t")
+    return float(t) if isinstance(t, int | float) and math.isfinite(t) else math.nan
+
+
+def _event_tables(events: list[dict[str, Any]]) -> list[str]:
+    """The table of kinds (count, first and last time), then the events that matter in full,
+    in time order (HTML rows)."""
+    e = html.escape
+    kinds: dict[str, list[float]] = {}  # kind -> [count, first t, last t]
+    for ev in events:
+        t = _t(ev)
+        row = kinds.setdefault(str(ev.get("kind")), [0, math.inf, -math.inf])
+        row[0] += 1
+        if math.isfinite(t):
+            row[1], row[2] = min(row[1], t), max(row[2], t)
+
+    def ts(t: float) -> str:
+        return f"{t:.3f}" if math.isfinite(t) else "-"
+
+    out = [f"<h2>Events by kind ({len(events)} events)</h2><table id='event-kinds'><tr>"
+           "<th>kind</th><th>count</th><th>first t (s)</th><th>last t (s)</th><th>below</th>"
+           "</tr>"]
+    for kind, (n, first, last) in sorted(kinds.items(), key=lambda kv: (kv[1][1], kv[0])):
+        out.append(f"<tr><td>{e(kind)}</td><td>{int(n)}</td><td>{ts(first)}</td>"
+                   f"<td>{ts(last)}</td><td>{'listed' if kind in MATTERS else 'counted only'}"
+                   "</td></tr>")
+    out.append("</table>")
+    shown = sorted((ev for ev in events if ev.get("kind") in MATTERS),
+                   key=lambda ev: (_t(ev) if math.isfinite(_t(ev)) else math.inf,
+                                   _int(ev.get("cycle"))))
+    out.append(f"<h2>Goals, commands, stops, faults, resets ({len(shown)})</h2>"
+               "<table id='events'><tr><th>cycle</th><th>t (s)</th><th>channel</th>"
+               "<th>kind</th><th>data</th></tr>")
+    for ev in shown:
+        data = json.dumps(ev.get("data", {}), default=str)
+        if len(data) > 240:
+            data = data[:237] + "..."
+        out.append(f"<tr><td>{e(str(ev.get('cycle')))}</td><td>{ts(_t(ev))}</td>"
+                   f"<td>{e(str(ev.get('topic')))}</td><td>{e(str(ev.get('kind')))}</td>"
+                   f"<td><code>{e(data)}</code></td></tr>")
+    out.append("</table>")
+    if not shown:
+        out.append("<p>none</p>")
+    return out
 
 
 _CSS = """body{font-family:sans-serif;margin:24px;color:#222;max-width:1200px}
@@ -270,20 +372,13 @@ def write_report(path: str | Path, out: str | Path) -> Path:
              "<h2>Summary</h2><table id='summary'>"]
     parts += [f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in summary]
     parts.append("</table>")
-    for fid, title, b64 in figs:
-        parts.append(f"<h2>{e(title)}</h2><img id='plot-{fid}' alt='{e(title)}' "
+    for fid, title, b64, caption, attrs in figs:
+        extra = "".join(f" {k}='{e(v)}'" for k, v in attrs.items())
+        parts.append(f"<h2>{e(title)}</h2><img id='plot-{fid}' alt='{e(title)}'{extra} "
                      f"src='data:image/png;base64,{b64}'>")
-    parts.append(f"<h2>Events ({len(log.events)})</h2><table id='events'><tr><th>cycle</th>"
-                 "<th>t (s)</th><th>channel</th><th>kind</th><th>data</th></tr>")
-    for ev in log.events[:_MAX_EVENTS]:
-        data = json.dumps(ev.get("data", {}))
-        if len(data) > 240:
-            data = data[:237] + "..."
-        parts.append(f"<tr><td>{ev['cycle']}</td><td>{ev['t']:.3f}</td><td>{e(ev['topic'])}"
-                     f"</td><td>{e(ev['kind'])}</td><td><code>{e(data)}</code></td></tr>")
-    parts.append("</table>")
-    if len(log.events) > _MAX_EVENTS:
-        parts.append(f"<p>... and {len(log.events) - _MAX_EVENTS} more events.</p>")
+        if caption:
+            parts.append(f"<p class='note' id='note-{fid}'>{e(caption)}</p>")
+    parts += _event_tables(log.events)
     parts.append("</body></html>")
     out.mkdir(parents=True, exist_ok=True)
     page = out / "index.html"

@@ -38,7 +38,13 @@ def run_scenario_logged(scenario: Any, bus: Any = "embedded", interface: str | N
     arguments: every bus, "none" / "embedded" / "external", and mode "drive-pid", whose drives
     take position targets); the SimResult's summary gains ``log`` (files, dropped)."""
     from gimbal_rt.model import default_params
-    from gimbal_rt.sim.runner import SimRunner, _bus, scenario_gains, sim_hardware
+    from gimbal_rt.sim.runner import (
+        SimRunner,
+        bus_kind,
+        plant_hash,
+        scenario_gains,
+        sim_hardware,
+    )
 
     out = check_out(out)
     try:
@@ -49,7 +55,7 @@ def run_scenario_logged(scenario: Any, bus: Any = "embedded", interface: str | N
     params = default_params()
     if gains is None:
         gains = scenario_gains(scenario, params)
-    b = _bus(bus)
+    b = bus_kind(bus)
     own = hardware is None
     hw = hardware if hardware is not None else sim_hardware(
         scenario, bus, interface, channel, bitrate, report=report, realtime=realtime,
@@ -59,6 +65,7 @@ def run_scenario_logged(scenario: Any, bus: Any = "embedded", interface: str | N
                  else f"{b} {interface}:{channel or ''}")
         md = sim_metadata(scenario, text, gains, params, hw, where, realtime)
         md["position_mode"] = json.dumps(bool(getattr(hw, "position_mode", False)))
+        md["plant_hash"] = plant_hash(scenario, hw) or ""
         sink = McapSink(out, metadata=md, lossless=not realtime, mode=mode)
         try:
             if hasattr(hw, "frame_tap"):

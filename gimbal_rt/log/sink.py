@@ -15,7 +15,21 @@ thread mode (``mode="thread"``) stays for tests and measurements.
 
 A full ring drops the record and counts it (``dropped``; the writer logs a ``log_dropped``
 event); ``lossless=True`` (lockstep simulation, where there is no deadline to keep) waits for
-room instead. Must not encode or do I/O on the caller's thread beyond this hand-over.
+room instead. The event queue is bounded too (``EVENT_QUEUE``; drops counted, logged as a
+``log_dropped`` event with ``queue: "events"``). An event that cannot be pickled (too deep:
+RecursionError; too big; not picklable) is replaced by a placeholder of the same kind,
+``{"unlogged": why}``, and counted (``unlogged``); the forwarder goes on (one that pickles but
+cannot be encoded, or any in thread mode: the writer does the same, gimbal_rt.log.writer).
+
+The writer's end is watched, not only read at close: the thread reading its answers sees its
+stdout close the moment it dies (disk full, any error, killed). The sink is then *failed*:
+:meth:`McapSink.health` says so (``state``, ``error``, ``dropped``: cycle rows not logged,
+counting from the rows it had not written), the callback of :meth:`McapSink.on_failure` is
+called once (the service turns it into a ``log_failed`` event), and from then on the cycle's
+calls only count. The writer is not restarted: the log stays failed until the service restarts
+(a full disk would fail the next file too). The writer process runs in a session of its own
+and ignores SIGINT and SIGTERM (gimbal_rt.log.writer): the service ends it, after its last row.
+Must not encode or do I/O on the caller's thread beyond this hand-over.
 """
 
 from __future__ import annotations
@@ -30,7 +44,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -38,12 +52,16 @@ from typing import Any
 
 from gimbal_rt.log import channels as ch
 from gimbal_rt.log.ring import RowRing
-from gimbal_rt.log.writer import FRAME_WIDTH, METADATA_ITEM, LogConfig, serve
+from gimbal_rt.log.writer import CHILD_COMMAND, FRAME_WIDTH, METADATA_ITEM, LogConfig, serve
 
-__all__ = ["McapSink", "RotatingMcapSink"]
+__all__ = ["McapSink", "RotatingMcapSink", "EVENT_QUEUE", "EVENT_BYTES"]
 
 _START_TIMEOUT_S = 60.0
 _CLOSE_TIMEOUT_S = 60.0
+#: Events (and metadata updates) waiting for the forwarder; more are dropped, counted.
+EVENT_QUEUE = 4096
+#: An event whose pickle is longer than this is logged as a placeholder.
+EVENT_BYTES = 1 << 18
 
 
 class McapSink:
@@ -80,21 +98,36 @@ class McapSink:
         self.stats: dict[str, Any] | None = None
         self._closed = False
         self._final_dropped: int | None = None
+        self._final_rows = 0
         self._proc: Any = None
         self._thread: threading.Thread | None = None
-        self._events: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._events: queue.Queue[Any] = queue.Queue(maxsize=EVENT_QUEUE)
         self._pending: collections.deque[Any] = collections.deque()  # this cycle's events
+        self.events_dropped = 0  # the cycle's thread counts these (idle)
+        self._fwd_dropped = 0  # and the forwarder these (the writer gone)
+        self.unlogged = 0  # events logged as a placeholder (the forwarder's count)
+        self._failure: str | None = None
+        self._dead = False  # the writer is gone: the cycle's calls only count
+        self._unwritten = 0  # rows in the ring when the writer failed
+        self._lost_rows = 0  # rows handed over after it failed
+        self._lost_frames = 0
+        self._done = False  # the writer answered "done"
+        self._fail_lock = threading.Lock()
+        self._failure_cb: Callable[[dict[str, Any]], None] | None = None
         #: Set by the service: the forwarder waits for room before the cycle's wake-up
-        #: (gimbal_rt.cycle.clock.HelperGate, any object with ``wait()``); None: no wait.
+        #: (gimbal_rt.cycle.gate.HelperGate, any object with ``wait()``); None: no wait.
         self.gate: Any = None
         self._result: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         if mode == "process":
             # A fresh interpreter (not multiprocessing, which would re-import the caller's
             # main module): rings by name, events pickled over its stdin by a forwarder thread
             # that sleeps in queue.get between events, answers as JSON lines on its stdout.
+            # Its own session: a Ctrl-C or a signal to the service's process group does not
+            # reach it; it ignores SIGINT and SIGTERM from its first statement (CHILD_COMMAND).
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "gimbal_rt.log.writer"], stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE)
+                [sys.executable, "-c", CHILD_COMMAND, "gimbal_rt.log.writer"],  # named in ps
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, start_new_session=True)
             assert self._proc.stdin is not None
             pickle.dump((cfg, self.rows.name, self.rows.capacity, width, self.frames.name,
                          self.frames.capacity, os.getpid()), self._proc.stdin)
@@ -108,53 +141,133 @@ class McapSink:
         else:
             def main() -> None:
                 try:
-                    self._result.put(("done", serve(cfg, self.rows, self.frames,
-                                                    self._events.get_nowait)))
+                    stats = serve(cfg, self.rows, self.frames, self._events.get_nowait)
+                    self._done = True
+                    self._result.put(("done", stats))
                 except BaseException as exc:
-                    self._result.put(("error", f"{type(exc).__name__}: {exc}"))
+                    why = f"{type(exc).__name__}: {exc}"
+                    self._fail(why)
+                    self._result.put(("error", why))
 
             self._thread = threading.Thread(target=main, name="gimbal-rt-log", daemon=True)
             self._thread.start()
 
     def _read_answers(self) -> None:
+        """The writer's answers; its stdout at EOF is its end (the watch of the writer)."""
         assert self._proc is not None and self._proc.stdout is not None
         for line in self._proc.stdout:
             try:
                 kind, value = json.loads(line)
             except ValueError:
                 continue
+            if kind == "done":
+                self._done = True
+            elif kind == "error":
+                self._fail(str(value))
             self._result.put((kind, value))
-        self._result.put(("error", f"writer process ended (exit code {self._proc.wait()})"))
+        why = f"writer process ended (exit code {self._proc.wait()})"
+        if not self._done:
+            self._fail(why)
+        self._result.put(("error", why))
+
+    def _fail(self, why: str) -> None:
+        """The writer is gone (any thread): failed, counted from its unwritten rows, the
+        callback told once."""
+        with self._fail_lock:
+            if self._failure is not None:
+                return
+            if self._final_dropped is None:  # the rings are not released yet
+                self._unwritten = self.rows.pending()
+            self._failure = why
+            self._dead = True
+            cb = self._failure_cb
+        if cb is not None:
+            try:
+                cb(self.health())
+            except Exception:  # the failure stays in health(); this thread must live
+                pass
+
+    def on_failure(self, callback: Callable[[dict[str, Any]], None]) -> None:
+        """``callback(health)`` once the writer fails (from the thread that saw it; at once
+        if it already has). It must only hand over (the service queues an event)."""
+        with self._fail_lock:
+            self._failure_cb = callback
+            failed = self._failure is not None
+        if failed:
+            callback(self.health())
+
+    def health(self) -> dict[str, Any]:
+        """``state`` ok | failed | closed, ``error`` (the writer's, or None), ``file`` (the
+        run's path; rotated files are NAME-NNNN), ``dropped`` (cycle rows not logged: a full
+        ring's, and since a failure every row the writer had not written), ``frames_dropped``,
+        ``events_dropped``, ``unlogged`` (events logged as a placeholder). Any thread."""
+        with self._fail_lock:  # not while close() releases the rings
+            if self._final_dropped is None:
+                rows, frames = self.rows.dropped, self.frames.dropped
+            else:
+                rows, frames = self._final_rows, self._final_dropped - self._final_rows
+        state = "failed" if self._failure is not None else "closed" if self._closed else "ok"
+        return {"state": state, "error": self._failure, "file": self.cfg.path,
+                "dropped": rows + self._unwritten + self._lost_rows,
+                "frames_dropped": frames + self._lost_frames,
+                "events_dropped": self.events_dropped + self._fwd_dropped,
+                "unlogged": self.unlogged}
+
+    def _pickled(self, item: Any) -> bytes:
+        """``item`` pickled, or its placeholder (counted) if it cannot be, or is too big."""
+        try:
+            data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+            if len(data) <= EVENT_BYTES:
+                return data
+            why = f"{len(data)} bytes pickled, more than {EVENT_BYTES}"
+        except Exception as exc:  # RecursionError, PicklingError, TypeError: this item only
+            why = f"{type(exc).__name__}: {str(exc)[:160]}"
+        self.unlogged += 1
+        if item[0] == METADATA_ITEM:
+            return pickle.dumps((METADATA_ITEM, {"unlogged": why}))
+        return pickle.dumps((item[0], item[1], item[2], {"unlogged": why}))
 
     def _forward(self) -> None:
         assert self._proc is not None and self._proc.stdin is not None
         stdin = self._proc.stdin
-        try:
-            while True:
-                item = self._events.get()
-                batch = [item]
-                while item is not None:
-                    try:
-                        item = self._events.get_nowait()
-                    except queue.Empty:
-                        break
-                    batch.append(item)
-                if self.gate is not None:  # once per batch, room for it (ZenohIO._publisher)
-                    self.gate.wait(len(batch))
-                for it in batch:
-                    if it is None:
-                        break
-                    pickle.dump(it, stdin)
-                stdin.flush()
-                if batch[-1] is None:
+        broken = False  # the writer is gone: what comes is drained and counted, to the end
+        sent_drops = 0
+        while True:
+            item = self._events.get()
+            batch = [item]
+            while item is not None:
+                try:
+                    item = self._events.get_nowait()
+                except queue.Empty:
                     break
-        except (BrokenPipeError, OSError):
+                batch.append(item)
+            items = [it for it in batch if it is not None]
+            if not broken:
+                try:
+                    if self.gate is not None:  # once per batch, room for it (ZenohIO._publisher)
+                        self.gate.wait(len(batch))
+                    out = [self._pickled(it) for it in items]
+                    drops = self.events_dropped
+                    if drops > sent_drops:  # what the full queue refused, said in the log
+                        k = max(self._next_k - 1, 0)
+                        out.append(pickle.dumps((k, k * self.cfg.dt, "log_dropped", {
+                            "n": drops - sent_drops, "total": drops, "queue": "events"})))
+                        sent_drops = drops
+                    stdin.write(b"".join(out))
+                    stdin.flush()
+                except (OSError, ValueError):  # BrokenPipe: the answers' thread reports it
+                    broken = True
+                    self._fwd_dropped += len(items)
+                except Exception:  # this batch only: the forwarder must reach the end
+                    self._fwd_dropped += len(items)
+            else:
+                self._fwd_dropped += len(items)
+            if batch[-1] is None:
+                break
+        try:
+            stdin.close()
+        except OSError:
             pass
-        finally:
-            try:
-                stdin.close()
-            except OSError:
-                pass
 
     def _expect(self, what: str, timeout: float) -> Any:
         try:
@@ -172,16 +285,24 @@ class McapSink:
     # ------------------------------------------------------------------ the cycle's side
     def on_cycle(self, row: tuple[float, ...]) -> None:
         """Hand one record row over (a copy into the ring; no encoding, no I/O)."""
+        if self._dead:  # the writer is gone (see the module docstring): counted, not queued
+            self._lost_rows += 1
+            return
         self._next_k = int(row[self._kcol]) + 1
         if not self.rows.put(row) and self.lossless:
             self._wait_put(self.rows, row)
 
-    @staticmethod
-    def _wait_put(ring: RowRing, row: Any) -> None:
-        """Lockstep only: not a drop, wait for room."""
+    def _wait_put(self, ring: RowRing, row: Any) -> None:
+        """Lockstep only: not a drop, wait for room (while the writer lives)."""
         ring.unput_drop()
         while not ring.put(row):
             ring.unput_drop()
+            if self._dead:
+                if ring is self.rows:
+                    self._lost_rows += 1
+                else:
+                    self._lost_frames += 1
+                return
             time.sleep(0.0005)
 
     def on_event(self, event: Any) -> None:
@@ -194,7 +315,11 @@ class McapSink:
         the queue now, so the thread that forwards them wakes outside the cycle's timed part."""
         pending = self._pending
         while pending:
-            self._events.put(pending.popleft())
+            item = pending.popleft()
+            try:
+                self._events.put_nowait(item)
+            except queue.Full:  # the forwarder is behind: counted, said in the log
+                self.events_dropped += 1
 
     def update_metadata(self, extra: Mapping[str, str]) -> None:
         """Metadata keys known only once the run started (the service: the drives' torque
@@ -202,10 +327,17 @@ class McapSink:
         Any thread; not for the cycle's (it copies a dict)."""
         if self._closed:
             raise ValueError("McapSink.update_metadata: the sink is closed")
-        self._events.put((METADATA_ITEM, {str(k): str(v) for k, v in extra.items()}))
+        try:
+            self._events.put((METADATA_ITEM, {str(k): str(v) for k, v in extra.items()}),
+                             timeout=1.0)
+        except queue.Full:
+            self.events_dropped += 1
 
     def frame_tap(self, t: float, can_id: int, data: bytes, is_rx: bool) -> None:
         """The hardware's tap: every CAN frame sent or received (classic CAN, <= 8 bytes)."""
+        if self._dead:
+            self._lost_frames += 1
+            return
         row = (self._next_k, t, can_id, 1.0 if is_rx else 0.0, len(data),
                int.from_bytes(data[:4], "little"), int.from_bytes(data[4:8], "little"))
         if not self.frames.put(row) and self.lossless:
@@ -227,7 +359,7 @@ class McapSink:
         self._closed = True
         self.rows.close_producer()
         self.idle()
-        self._events.put(None)
+        self._put_end()
         try:
             self.stats = self._expect("done", _CLOSE_TIMEOUT_S)
         finally:
@@ -239,9 +371,25 @@ class McapSink:
                 except subprocess.TimeoutExpired:
                     self._proc.kill()
                     self._proc.wait()
-            self._final_dropped = self.rows.dropped + self.frames.dropped
-            self.rows.release()
-            self.frames.release()
+            with self._fail_lock:
+                self._final_rows = self.rows.dropped
+                self._final_dropped = self.rows.dropped + self.frames.dropped
+                self.rows.release()
+                self.frames.release()
+
+    def _put_end(self) -> None:
+        """The end (None) into the queue, whatever: a queue full for 5 s (the forwarder stuck)
+        gives up its oldest item."""
+        while True:
+            try:
+                self._events.put(None, timeout=5.0)
+                return
+            except queue.Full:
+                try:
+                    self._events.get_nowait()
+                    self.events_dropped += 1
+                except queue.Empty:
+                    pass
 
     @property
     def files(self) -> list[str]:

@@ -7,6 +7,13 @@ McapSink` fills, encodes (gimbal_rt.log.channels), writes, and finishes a chunk 
 ``flush_s`` seconds, so a process killed outright loses at most that much. It runs in a
 process of its own (the default) or a thread; never on the cycle's thread.
 
+The writer process ignores SIGINT and SIGTERM (set before anything else, by the command line
+gimbal_rt.log.sink starts it with, and again in :func:`_child_main`) and runs in a session of
+its own: a Ctrl-C, a ``kill -TERM -PGID`` or systemd's stop reach the service only, which ends
+the writer after the last record. It ends by itself when its parent is gone (its stdin at EOF,
+or ``getppid`` changed), finishing the file. An event it cannot encode is logged as a
+placeholder (same kind, ``{"unlogged": why}``) and counted; the loop goes on.
+
 Must not touch the cycle or the hardware; it only reads what the sink handed over.
 """
 
@@ -24,10 +31,11 @@ from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from gimbal_rt.log import channels as ch
+from gimbal_rt.log.meta import clock_origin
 from gimbal_rt.log.ring import RowRing
 
 __all__ = ["LogConfig", "McapFileWriter", "serve", "FRAME_WIDTH", "METADATA_ITEM",
-           "frame_bytes", "rotated_path"]
+           "CHILD_COMMAND", "frame_bytes", "rotated_path"]
 
 #: First element of an event-queue item that updates the metadata (not an event).
 METADATA_ITEM = "metadata"
@@ -49,7 +57,7 @@ class LogConfig:
     ``time_base_ns``: log time of cycle 0 (0 for a simulation; the service's start, Unix ns).
     ``rotate_bytes`` / ``rotate_s``: start a new file past this size / span of cycle time.
     ``idle``: the writer process runs SCHED_IDLE (false: normal scheduling, for a service that
-    keeps its cycle's CPU for itself, gimbal_rt.cycle.clock.reserve_cpu)."""
+    keeps its cycle's CPU for itself, gimbal_rt.cycle.cpu.reserve_cpu)."""
 
     path: str
     metadata: Mapping[str, str] = field(default_factory=dict)
@@ -102,6 +110,7 @@ class McapFileWriter:
         self.files: list[str] = []
         self.messages = 0
         self.dropped_seen = 0
+        self.unlogged = 0  # events written as a placeholder (see _write_item)
         self._index = 0
         self._stream: IO[bytes] | None = None
         self._w: Writer | None = None
@@ -146,6 +155,8 @@ class McapFileWriter:
         md.setdefault("dt", repr(cfg.dt))
         md.setdefault("time_base_ns", str(cfg.time_base_ns))
         md["file_index"] = str(self._index)
+        self._origin = clock_origin()  # this file's wall-clock start (gimbal_rt.log.meta)
+        md.update(self._origin)
         w.add_metadata(ch.METADATA_NAME, md)
         self._w = w
         self.files.append(path)
@@ -223,6 +234,7 @@ class McapFileWriter:
         md.setdefault("dt", repr(self.cfg.dt))
         md.setdefault("time_base_ns", str(self.cfg.time_base_ns))
         md["file_index"] = str(self._index)
+        md.update(self._origin)
         assert self._w is not None
         self._w.add_metadata(ch.METADATA_NAME, md)
 
@@ -261,6 +273,27 @@ def _fields_json(fields: tuple[tuple[str, int], ...]) -> str:
 EventGet = Callable[[], Any]
 
 
+def _write_item(w: McapFileWriter, item: Any) -> None:
+    """One event-queue item into the file; one that cannot be encoded (too deep, not JSON-able,
+    malformed) becomes a placeholder of the same kind. OSError (the disk) is the writer's end."""
+    try:
+        if len(item) == 2 and item[0] == METADATA_ITEM:
+            w.metadata(item[1])
+        else:
+            w.event(*item)
+        return
+    except OSError:
+        raise
+    except Exception as exc:  # RecursionError, TypeError, ValueError: this item only
+        why = f"{type(exc).__name__}: {str(exc)[:160]}"
+    w.unlogged += 1
+    try:
+        k, t, kind = int(item[0]), float(item[1]), str(item[2])[:64]
+    except Exception:  # not even an event's head
+        k, t, kind = 0, 0.0, "unlogged"
+    w.event(k, t, kind, {"unlogged": why})
+
+
 def serve(cfg: LogConfig, rows: RowRing, frames: RowRing, get_event: EventGet,
           poll_s: float = 0.01, parent_pid: int | None = None) -> dict[str, Any]:
     """The writer's loop, until the producer's sentinel (``None`` from ``get_event``) and empty
@@ -285,10 +318,7 @@ def serve(cfg: LogConfig, rows: RowRing, frames: RowRing, get_event: EventGet,
                 if item is None:
                     done = True
                     break
-                if len(item) == 2 and item[0] == METADATA_ITEM:
-                    w.metadata(item[1])
-                else:
-                    w.event(*item)
+                _write_item(w, item)
             r = rows.take()
             if len(r):
                 w.rows(r)
@@ -314,7 +344,16 @@ def serve(cfg: LogConfig, rows: RowRing, frames: RowRing, get_event: EventGet,
                 time.sleep(poll_s)
     finally:
         w.close()
-    return {"files": w.files, "messages": w.messages, "dropped": w.dropped_seen}
+    return {"files": w.files, "messages": w.messages, "dropped": w.dropped_seen,
+            "unlogged": w.unlogged}
+
+
+#: ``python -c`` text of the writer process: SIGINT and SIGTERM ignored first, before any
+#: import that takes time (numpy, mcap; a signal then would end it with a traceback), then
+#: :func:`_child_main`, which ignores them again (for ``python -m gimbal_rt.log.writer``).
+CHILD_COMMAND = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                 "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                 "from gimbal_rt.log.writer import child_exit; child_exit()")
 
 
 def _child_main() -> int:
@@ -323,6 +362,10 @@ def _child_main() -> int:
     stdin: one pickled set-up tuple, then pickled events, EOF at the end (or when the parent
     dies); stdout: JSON lines ``["ready", null]``, then ``["done", stats]`` or ``["error", why]``.
     """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service ends us (module docstring)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     import json
     import pickle
     import queue
@@ -363,8 +406,11 @@ def _child_main() -> int:
             events.put(None)  # the end, or the parent is gone
 
     def answer(kind: str, value: Any) -> None:
-        sys.stdout.write(json.dumps([kind, value]) + "\n")
-        sys.stdout.flush()
+        try:
+            sys.stdout.write(json.dumps([kind, value]) + "\n")
+            sys.stdout.flush()
+        except OSError:  # the parent is gone (BrokenPipe): nobody to tell, the file is done
+            pass
 
     threading.Thread(target=read_events, daemon=True).start()
     try:
@@ -380,5 +426,21 @@ def _child_main() -> int:
     return 0
 
 
+def child_exit() -> None:
+    """:func:`_child_main`, then the process's end without the interpreter's finalization: its
+    reader thread may be inside a read of stdin (the parent alive, the writer failed), and
+    finalizing then aborts ("Fatal Python error: _enter_buffered_busy"). Everything is
+    written, answered and flushed by then."""
+    import sys
+
+    code = _child_main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except OSError:  # the parent is gone
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(_child_main())
+    child_exit()

@@ -13,6 +13,8 @@ How a goal becomes motion:
   reference is C2-continuous across goal changes; the old motion and queue are dropped. If the
   reference is moving, the new motion is two quintics (see PlannerConfig.blend_s).
 - A queued goal (``queue = true``) starts where and when the last queued motion ends, at rest.
+  At most ``MAX_QUEUE`` goals are planned and not yet reached (the moving one included): one
+  more queued is refused (field ``queue``), so a stream of queued goals cannot grow the plan.
 - Every goal ends at rest on its target at its arrive cycle. Before anything changes, every
   new segment is checked against the per-axis speed and acceleration limits and joint ranges
   (closed form from rest; otherwise Bernstein hull bounds, and the exact extremes of
@@ -46,13 +48,16 @@ from gimbal_rt.planner.quintic import (
     speed_peaks,
 )
 
-__all__ = ["Planner", "GoalInfo", "Segment"]
+__all__ = ["Planner", "GoalInfo", "Segment", "MAX_QUEUE"]
 
 State = tuple[float, float, float, float, float, float, float, float, float]
 Triple = tuple[float, float, float]
 
 #: Relative slack of the limit checks (float rounding of the polynomial arithmetic).
 LIMIT_RTOL = 1e-9
+
+#: Goals planned and not yet reached at most (see the module docstring).
+MAX_QUEUE = 32
 
 
 @dataclass(frozen=True)
@@ -131,6 +136,7 @@ class Planner:
         self._dt = cfg.dt
         self._m = cfg.hold_cycles
         self._segs: list[Segment] = []
+        self._ends: list[int] = []  # arrive cycle of each goal planned (at most MAX_QUEUE)
         self._i = 0  # index of the segment the last lookup found (lookups move forward)
         self._rest_state: State = _rest((float(qa[0]), float(qa[1]), float(qa[2])))
         self._held: State = self._rest_state
@@ -212,6 +218,9 @@ class Planner:
         dt = self._dt
         segs = self._segs
         if goal.queue and segs and segs[-1].k_end > k:
+            pending = sum(1 for e in self._ends if e > k)
+            if pending >= MAX_QUEUE:
+                raise GoalError("queue", f"{pending} goals queued (the limit)")
             k_start = segs[-1].k_end
             start = segs[-1].end_state
         else:
@@ -262,8 +271,11 @@ class Planner:
             while segs and segs[0].k_end <= k:
                 segs.pop(0)
             segs.extend(new)
+            self._ends = [e for e in self._ends if e > k]
+            self._ends.append(k_arrive)
         else:
             self._segs = list(new)
+            self._ends = [k_arrive]
         self._i = 0
         self._rest_state = _rest(qf)
         self._k_last = max(self._k_last, k)

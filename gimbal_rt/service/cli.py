@@ -1,11 +1,15 @@
-"""``gimbal-rt run | goal | status | fault-reset | stop | enable``: the service and its clients.
+"""``gimbal-rt run | goal | status | fault-reset | stop | enable | zenoh-credentials``: the
+service, its clients and a site's zenoh credentials.
 
-Owns the six sub-commands of docs/design.md "Command line": ``run`` starts the service
-(gimbal_rt.service.service); the others are one zenoh query each on ``gimbal/<id>/command`` or
-``.../status`` from a client session (mode client, explicit ``--connect`` endpoints, default
-``tcp/127.0.0.1:7447``, multicast scouting off; ``--zenoh-config FILE``: a zenoh JSON5 file with
-credentials / TLS applied first, those keys on top of it), print the answer and exit 0 (ok), 1 (the
-service refused) or 2 (no service answered, bad arguments). Must not hold service logic.
+Owns the sub-commands of docs/design.md "Command line": ``run`` starts the service
+(gimbal_rt.service.service); ``goal`` ... ``enable`` are one zenoh query each on
+``gimbal/<id>/command`` or ``.../status`` from a client session (mode client, multicast scouting
+off; ``--zenoh-config FILE``: a zenoh JSON5 file with credentials / TLS / the router's endpoint
+applied first; ``--connect`` overrides its endpoints, default ``tcp/127.0.0.1:7447`` when neither
+says), print the answer and exit 0 (ok), 1 (the service refused) or 2 (no service answered, bad
+arguments). ``zenoh-credentials`` writes a site's zenoh files from the templates in
+deploy/zenoh (random passwords, one block of router rules per gimbal). Must not hold service
+logic.
 """
 
 from __future__ import annotations
@@ -13,16 +17,29 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
+import secrets
 import sys
+from pathlib import Path
 from typing import Any
 
 from protocol.bus import INTERFACES
 
-__all__ = ["register", "run_service", "goal", "status", "command", "query"]
+__all__ = ["register", "run_service", "goal", "status", "command", "query",
+           "zenoh_credentials", "site_files"]
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 FOXGLOVE_PORT = 8765  # foxglove-sdk's default (gimbal_rt.log.live.DEFAULT_PORT)
 QUERY_TIMEOUT = 3.0  # s: the service answers a command within its own 2 s ticket timeout
+#: The shipped templates (a source tree's; an installed gateway's copies in /etc/gimbal-rt/zenoh).
+TEMPLATES = (Path(__file__).resolve().parents[2] / "deploy" / "zenoh",
+             Path("/etc/gimbal-rt/zenoh"))
+TEMPLATE_ROUTER = "tcp/192.0.2.1:7447"  # the documentation address in the templates
+TEMPLATE_PEERS = '["tcp/198.51.100.1:7447"]'
+TEMPLATE_DICTIONARY = "/etc/zenoh/users.txt"
+PASSWORD_BYTES = 24  # secrets.token_urlsafe: 32 characters, 192 random bits
+_USER = re.compile(r"^[A-Za-z0-9_.-]+$")  # a dictionary user name and a key chunk
 
 
 class NoService(ValueError):
@@ -33,11 +50,12 @@ def _client_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument("--id", default="g1", help="the gimbal's id (keys gimbal/<id>/..., "
                                               "default g1)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"zenoh endpoint of the service or a router (default {DEFAULT_CONNECT};"
-                        " repeat for several)")
+                   help="zenoh endpoint of the service or a router (default: the "
+                        f"--zenoh-config file's, else {DEFAULT_CONNECT}; repeat for several)")
     p.add_argument("--zenoh-config", metavar="FILE",
-                   help="zenoh JSON5 configuration (user/password, TLS certificates) applied "
-                        "first; mode client, --connect and scouting off are set on top of it")
+                   help="zenoh JSON5 configuration (user/password, TLS certificates, the "
+                        "router's endpoint) applied first; mode client, --connect and "
+                        "scouting off are set on top of it")
     p.add_argument("--timeout", type=float, default=QUERY_TIMEOUT,
                    help=f"s to wait for the answer (default {QUERY_TIMEOUT:g})")
 
@@ -90,12 +108,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     for name, text in (("fault-reset", "reset the drives' faults and re-enable, holding the "
                                        "current pose"),
-                       ("stop", "stop the current motion and hold where it is"),
+                       ("stop", "decelerate to rest within the limits and hold there"),
                        ("enable", "enable the drives again (e.g. after a drive came back)")):
         p = subparsers.add_parser(name, help=text, description=text + ". Exit 0 ok, 1 "
                                   "refused, 2 no service answered.")
         _client_args(p)
         p.set_defaults(func=command, command_name=name.replace("-", "_"))
+
+    p = subparsers.add_parser(
+        "zenoh-credentials", help="write a site's zenoh files: random passwords, per-gimbal "
+                                  "router rules",
+        description="From the templates in deploy/zenoh, write to --out: users.txt (the "
+                    "router's user:password dictionary), router.json5 (one block of access "
+                    "rules per --gimbal), service-site-<id>.json5 per gimbal and "
+                    "operator-site.json5, each with a fresh random password, mode 0600. "
+                    "Existing files are kept unless --force.")
+    p.add_argument("--gimbal", action="append", required=True, metavar="ID",
+                   help="a gimbal of the site (its [id]); repeat for each")
+    p.add_argument("--router", required=True, metavar="ENDPOINT",
+                   help="the site router's endpoint (it listens there, the services connect)")
+    p.add_argument("--peer-router", action="append", default=[], metavar="ENDPOINT",
+                   help="another site's router this one connects to (repeat; default none)")
+    p.add_argument("--dictionary", default=TEMPLATE_DICTIONARY, metavar="PATH",
+                   help=f"where the router reads users.txt (default {TEMPLATE_DICTIONARY})")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder to write to")
+    p.add_argument("--templates", metavar="DIR",
+                   help="the template folder (default: " + ", else ".join(map(str, TEMPLATES))
+                        + ")")
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
+    p.set_defaults(func=zenoh_credentials)
 
 
 # ------------------------------------------------------------------------------- the service
@@ -119,6 +160,9 @@ def run_service(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             raise ValueError(str(exc)) from None
         cfg = replace(cfg, zenoh=replace(cfg.zenoh, listen=z.listen))
+    from gimbal_rt.service.zenoh_io import zenoh_config
+
+    zenoh_config(cfg.zenoh)  # the file parsed, a placeholder refused: before anything starts
     if args.no_log:
         cfg = replace(cfg, log=replace(cfg.log, enabled=False))
     if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
@@ -129,8 +173,6 @@ def run_service(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------- clients
 def _zenoh_config_file(args: argparse.Namespace) -> str | None:
     """``--zenoh-config``, checked before anything is opened (a wrong file: exit 2)."""
-    from pathlib import Path
-
     path = getattr(args, "zenoh_config", None)
     if path is None:
         return None
@@ -139,7 +181,7 @@ def _zenoh_config_file(args: argparse.Namespace) -> str | None:
     from gimbal_rt.service.zenoh_io import ZenohError, client_config
 
     try:
-        client_config([DEFAULT_CONNECT], path)  # parsed now: a JSON5 error is bad input
+        client_config(None, path)  # parsed now: a JSON5 error, a placeholder: bad input
     except ZenohError as exc:
         raise ValueError(f"--zenoh-config {exc}") from None
     return str(path)
@@ -153,8 +195,8 @@ def query(key: str, payload: dict[str, Any] | None, connect: list[str] | None,
 
     from gimbal_rt.service.zenoh_io import ZenohError, client_config, open_session
 
-    endpoints = connect or [DEFAULT_CONNECT]
-    cfg = client_config(endpoints, config_file)  # ZenohError (a ValueError): bad input
+    cfg = client_config(connect or None, config_file)  # ZenohError (a ValueError): bad input
+    endpoints = [str(e) for e in json.loads(cfg.get_json("connect/endpoints"))]
     try:
         session = open_session(cfg, "connect " + " ".join(endpoints))
     except ZenohError as exc:
@@ -257,3 +299,95 @@ def _id(args: argparse.Namespace) -> str:
         return validate_id(args.id)
     except ValueError as exc:
         raise ValueError(f"--id: {exc}") from None
+
+
+# ------------------------------------------------------------------------------- credentials
+def _template_dir(given: str | None) -> Path:
+    for d in [Path(given)] if given else TEMPLATES:
+        if (d / "router.json5").is_file():
+            return d
+    where = given or " or ".join(map(str, TEMPLATES))
+    raise ValueError(f"--templates {where}: no router.json5 there")
+
+
+def _block(text: str, name: str, ids: list[str]) -> str:
+    """The ``begin/end gimbal NAME`` block of the router template, once per id (written from
+    the block of "g1": the id replaced in its names and keys)."""
+    m = re.search(rf"^[ \t]*// ---- begin gimbal {name}[^\n]*\n(.*?)^[ \t]*// ---- end gimbal "
+                  rf"{name}[^\n]*\n", text, re.S | re.M)
+    if m is None:
+        raise ValueError(f"router.json5: no '// ---- begin gimbal {name}' ... 'end' block")
+    one = m.group(1)
+    # only "g1" as a whole name or key chunk: "gimbal/g1/goal", ["g1"], "g1-serve-in"
+    blocks = "".join(re.sub(r'(?<=["/])g1(?=["/-])', gid, one) for gid in ids)
+    return text[:m.start(1)] + blocks + text[m.end(1):]
+
+
+def site_files(ids: list[str], router: str, peers: list[str], dictionary: str,
+               templates: Path) -> dict[str, str]:
+    """File name -> text of a site's zenoh files, each with fresh random passwords (checked:
+    every JSON5 text parses as a zenoh configuration). ValueError: a bad id or endpoint."""
+    import zenoh
+
+    from gimbal_rt.service.config import PASSWORD_PLACEHOLDER, config_from_dict
+
+    for gid in ids:
+        if not _USER.match(gid):
+            raise ValueError(f"--gimbal {gid!r}: expected letters, digits, '_', '.', '-' only")
+    if len(set(ids)) != len(ids) or "operator" in ids:
+        raise ValueError(f"--gimbal {' '.join(ids)}: ids must be distinct and not 'operator'")
+    try:
+        config_from_dict({"zenoh": {"connect": [router, *peers]}}, "--router/--peer-router")
+    except ValueError as exc:
+        raise ValueError(str(exc)) from None
+    password = {u: secrets.token_urlsafe(PASSWORD_BYTES) for u in [*ids, "operator", "router"]}
+
+    def fill(name: str, user: str) -> str:
+        text = (templates / name).read_text()
+        if PASSWORD_PLACEHOLDER not in text:
+            raise ValueError(f"{templates / name}: no {PASSWORD_PLACEHOLDER} to replace")
+        return (text.replace(PASSWORD_PLACEHOLDER, password[user])
+                .replace("@GIMBAL_RT_ID@", user)
+                .replace(json.dumps(TEMPLATE_ROUTER), json.dumps(router)))
+
+    router_text = fill("router.json5", "router").replace(TEMPLATE_PEERS, json.dumps(peers))
+    router_text = router_text.replace(json.dumps(TEMPLATE_DICTIONARY), json.dumps(dictionary))
+    for name in ("rules", "subjects", "policies"):
+        router_text = _block(router_text, name, ids)
+    out = {"router.json5": router_text, "operator-site.json5": fill("operator-site.json5",
+                                                                    "operator")}
+    for gid in ids:
+        out[f"service-site-{gid}.json5"] = fill("service-site.json5", gid)
+    for name, text in out.items():
+        try:
+            zenoh.Config.from_json5(text)
+        except zenoh.ZError as exc:
+            raise ValueError(f"{name}: the template does not make a zenoh configuration "
+                             f"({str(exc).splitlines()[0] if str(exc) else exc})") from None
+    out["users.txt"] = "".join(f"{u}:{password[u]}\n" for u in [*ids, "operator"])
+    return out
+
+
+def zenoh_credentials(args: argparse.Namespace) -> int:
+    files = site_files(list(args.gimbal), args.router, list(args.peer_router), args.dictionary,
+                       _template_dir(args.templates))
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: not a folder")
+    there = [n for n in files if (out / n).exists()]
+    if there and not args.force:
+        raise ValueError(f"--out {out}: {', '.join(there)} already there (--force overwrites)")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in files.items():
+        path = out / name
+        # passwords: never readable by others, whatever the umask (install.sh: root:gimbal 0640)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.fchmod(fd, 0o600)
+            os.write(fd, text.encode())
+        finally:
+            os.close(fd)
+        print(f"wrote {path}")
+    print(f"site: gimbals {' '.join(args.gimbal)}; router {args.router} (users.txt -> "
+          f"{args.dictionary}); each gateway: [zenoh] config_file = service-site-<id>.json5")
+    return 0

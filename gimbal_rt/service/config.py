@@ -11,8 +11,10 @@ Sections (all optional; the defaults are those of the shipped file):
 - ``[bus]``: ``interface``, ``channel``, ``bitrate`` (protocol.bus.BusConfig);
 - ``[zenoh]``: ``mode`` (peer | client), ``listen`` / ``connect`` endpoint lists (default
   listen ``tcp/127.0.0.1:7447``), ``config_file`` (a zenoh JSON5 file for authentication /
-  TLS / access control, applied first; the keys here override it), ``scouting`` (multicast
-  scouting, default false);
+  TLS / access control, applied first), ``scouting`` (multicast scouting, default false).
+  Precedence: a key written here overrides the file; a key not written here is the file's
+  (None in :class:`ZenohSection`: "not set"), and the built-in default only without a file
+  (gimbal_rt.service.zenoh_io.zenoh_config resolves what neither says);
 - ``[rates]``: ``state_hz`` (state publishing rate, default 50);
 - ``[limits]``: ``torque_limit`` (N m, one number or three);
 - ``[health]``: ``missed_tpdo`` (TPDO1 missing in a row before a stop, 3), ``overruns``
@@ -27,9 +29,9 @@ Sections (all optional; the defaults are those of the shipped file):
   (the PM QoS wake-up latency held while running, as cyclictest does: 0 keeps the CPUs out
   of idle states that are slow to leave; -1: leave it),
   ``align`` (deadlines at the phase the kernel's periodic interrupts leave alone, found at
-  start: gimbal_rt.cycle.clock; true), ``guard`` (the deadlines hop away from an interrupt
+  start: gimbal_rt.cycle.phase; true), ``guard`` (the deadlines hop away from an interrupt
   that recurs every period and drifts towards them, e.g. a hypervisor's tick:
-  gimbal_rt.cycle.clock.PhaseGuard; true);
+  gimbal_rt.cycle.phase.PhaseGuard; true);
 - ``[fieldbus]``: ``period`` (s between SYNCs), ``heartbeat_ms``, ``timeout``,
   ``sync_watchdog`` (the drives fault when SYNCs stop: true), ``tpdo_timeout`` (s a cycle
   waits for its TPDO1s; default half a period), ``rpdo_deadline_ms`` (the drives fault when
@@ -39,9 +41,10 @@ Sections (all optional; the defaults are those of the shipped file):
 
 from __future__ import annotations
 
+import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -52,9 +55,15 @@ from protocol.bus import BusConfig, BusError
 
 __all__ = ["ServiceConfig", "ZenohSection", "HealthSection", "ControllerSection", "LogSection",
            "RealtimeSection", "FieldbusSection", "ConfigError", "load_config",
-           "config_from_dict", "DEFAULT_LISTEN", "validate_id", "with_bus"]
+           "config_from_dict", "DEFAULT_LISTEN", "validate_id", "with_bus", "ZENOH_DEFAULTS",
+           "zenoh_endpoints", "is_loopback", "PASSWORD_PLACEHOLDER", "SHIPPED_PASSWORDS",
+           "session_endpoints", "describe_endpoints"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: The password of the shipped zenoh files (deploy/zenoh): a file still holding it is refused.
+PASSWORD_PLACEHOLDER = "@GIMBAL_RT_PASSWORD@"
+#: Passwords refused in a zenoh file: the placeholder, and the one earlier releases shipped.
+SHIPPED_PASSWORDS = frozenset((PASSWORD_PLACEHOLDER, "change-me"))
 FHA_MAX_TORQUE_NM = 8.3  # Harmonic Drive FHA-11C-50 maximum torque (datasheet)
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 
@@ -75,11 +84,53 @@ def validate_id(value: object) -> str:
 
 @dataclass(frozen=True)
 class ZenohSection:
-    mode: str = "peer"
-    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
-    connect: tuple[str, ...] = ()
+    """The ``[zenoh]`` table. None: not set here (the config file's value, or without a file
+    the built-in default: peer, listen DEFAULT_LISTEN, connect nothing, scouting off)."""
+
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
     config_file: str | None = None
-    scouting: bool = False  # multicast scouting; docs/design.md: off unless configured
+    scouting: bool | None = None  # multicast scouting; docs/design.md: off unless configured
+
+
+#: The built-in [zenoh] defaults, used for what neither the TOML nor a config file sets.
+ZENOH_DEFAULTS = ZenohSection(mode="peer", listen=(DEFAULT_LISTEN,), connect=(), scouting=False)
+
+
+def zenoh_endpoints(value: Any, mode: str) -> tuple[str, ...]:
+    """The endpoints of a zenoh ``listen/endpoints`` or ``connect/endpoints`` value (parsed
+    JSON: a list, or zenoh's per-mode table ``{"router": [...], "peer": [...]}``) for ``mode``."""
+    if isinstance(value, Mapping):
+        value = value.get(mode, [])
+    if not isinstance(value, list):
+        return ()
+    return tuple(str(e) for e in value)
+
+
+def session_endpoints(get_json: Callable[[str], str]) -> tuple[str, tuple[str, ...],
+                                                           tuple[str, ...]]:
+    """(mode, listen, connect) of a zenoh configuration, from its ``get_json`` (what the
+    session opened from it has: the ``ready`` line names these)."""
+    mode = json.loads(get_json("mode")) or "peer"
+    return (str(mode), zenoh_endpoints(json.loads(get_json("listen/endpoints")), mode),
+            zenoh_endpoints(json.loads(get_json("connect/endpoints")), mode))
+
+
+def describe_endpoints(listen: tuple[str, ...], connect: tuple[str, ...]) -> str:
+    """``listen A B, connect C`` (the parts that are not empty)."""
+    parts = [f"{what} {' '.join(eps)}" for what, eps in (("listen", listen),
+                                                          ("connect", connect)) if eps]
+    return ", ".join(parts) or "nothing"
+
+
+def is_loopback(endpoint: str) -> bool:
+    """An endpoint only this machine reaches (127.0.0.0/8, ::1, localhost, a unix socket)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto == "unixsock-stream":
+        return True
+    host = rest.split("#", 1)[0].rsplit(":", 1)[0].strip("[]")
+    return host == "localhost" or host == "::1" or host.startswith("127.")
 
 
 @dataclass(frozen=True)
@@ -107,12 +158,12 @@ class LogSection:
 @dataclass(frozen=True)
 class RealtimeSection:
     priority: int | None = 80  # SCHED_FIFO priority; None: normal scheduling
-    #: The cycle's CPU, kept for it alone (gimbal_rt.cycle.clock.reserve_cpu); "last": the
+    #: The cycle's CPU, kept for it alone (gimbal_rt.cycle.cpu.reserve_cpu); "last": the
     #: highest the service may use; None: any, nothing pinned.
     cpu: int | Literal["last"] | None = None
     lock_memory: bool = True
     cpu_dma_latency_us: int | None = 0  # PM QoS held while running; None: leave it
-    align: bool = True  # deadlines away from the periodic interrupts (gimbal_rt.cycle.clock)
+    align: bool = True  # deadlines away from the periodic interrupts (gimbal_rt.cycle.phase)
     guard: bool = True  # deadlines hop away from a drifting periodic interrupt (PhaseGuard)
 
 
@@ -130,7 +181,7 @@ class FieldbusSection:
 class ServiceConfig:
     id: str = "g1"
     bus: BusConfig = BusConfig(interface="socketcan", channel="can0")
-    zenoh: ZenohSection = ZenohSection()
+    zenoh: ZenohSection = ZENOH_DEFAULTS
     state_hz: float = 50.0
     torque_limit: tuple[float, float, float] = (FHA_MAX_TORQUE_NM,) * 3
     health: HealthSection = HealthSection()
@@ -277,19 +328,23 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
         raise c.err(f"bus.{key}", str(exc)) from None
 
     t = c.table(data, "zenoh", ("mode", "listen", "connect", "config_file", "scouting"))
-    zd = ZenohSection()
-    mode = c.string(t, "mode", "zenoh", zd.mode, ("peer", "client")) or zd.mode
-    listen = c.endpoints(t, "listen", "zenoh", zd.listen)
-    connect = c.endpoints(t, "connect", "zenoh", zd.connect)
-    if mode == "client" and not connect:
-        raise c.err("zenoh.connect", "mode \"client\" needs at least one endpoint to connect to")
-    if mode == "peer" and not listen and not connect:
+    zfile = c.path(t, "config_file", "zenoh", None)
+    if zfile is not None and not Path(zfile).is_file():
+        raise c.err("zenoh.config_file", f"{zfile}: no such file")
+    # only the keys written here: the rest is the file's (or, without a file, the defaults')
+    zd = ZENOH_DEFAULTS if zfile is None else ZenohSection()
+    zcfg = ZenohSection(
+        mode=c.string(t, "mode", "zenoh", None, ("peer", "client")) if "mode" in t else zd.mode,
+        listen=c.endpoints(t, "listen", "zenoh", ()) if "listen" in t else zd.listen,
+        connect=c.endpoints(t, "connect", "zenoh", ()) if "connect" in t else zd.connect,
+        config_file=zfile,
+        scouting=c.flag(t, "scouting", "zenoh", False) if "scouting" in t else zd.scouting)
+    if zfile is None or ("mode" in t and "connect" in t):  # else the file may say: zenoh_config
+        if zcfg.mode == "client" and not zcfg.connect:
+            raise c.err("zenoh.connect",
+                        "mode \"client\" needs at least one endpoint to connect to")
+    if zfile is None and zcfg.mode == "peer" and not zcfg.listen and not zcfg.connect:
         raise c.err("zenoh.listen", "a peer needs an endpoint to listen on or to connect to")
-    zcfg = ZenohSection(mode=mode, listen=listen, connect=connect,
-                        config_file=c.path(t, "config_file", "zenoh", None),
-                        scouting=c.flag(t, "scouting", "zenoh", False))
-    if zcfg.config_file is not None and not Path(zcfg.config_file).is_file():
-        raise c.err("zenoh.config_file", f"{zcfg.config_file}: no such file")
 
     t = c.table(data, "rates", ("state_hz",))
     state_hz = c.num(t, "state_hz", "rates", 50.0, 0.1, 1000.0)

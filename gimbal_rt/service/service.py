@@ -7,18 +7,24 @@ use); the bus and the master's start-up (boot, scaling, PDOs, enable: gimbal_rt.
 the cycle (gimbal_rt.cycle) on :class:`~gimbal_rt.fieldbus.hardware.FieldbusHardware` with a
 real-time clock, in its own thread, holding the gimbal where it is (``q0`` None); the zenoh
 keys (gimbal_rt.service.zenoh_io); READY=1 to systemd once the drives are enabled.
-Then the main thread only waits: SIGTERM / SIGINT -> the cycle stops at its next cycle, the
+Then the main thread only waits: SIGTERM / SIGINT -> a controlled stop (the cycle's SHUTDOWN
+command: the reference decelerates to rest within the planner's limits, holds, then the drives'
+quick stop ramps and their holding brakes; at most STOP_WAIT s), the cycle's thread ends, the
 drives are disabled (``hardware.close()``: SWITCH ON DISABLED), the log is closed, zenoh is
-closed, exit 0.
+closed, exit 0. An exception in a cycle does not end the service: the cycle reports it (event
+``cycle_error``), stops the gimbal and disables the drives, and answers on (``fault_reset`` /
+``enable`` bring it back); only a cycle that raises in every cycle for long ends it.
 
 Prints (stdout, one line each; the journal under systemd): the master's bus-load table, a
-``ready`` line, every event (``t=...s kind key=value ...``), the timing on exit. Warnings
+``ready`` line, every event (``t=...s kind key=value ...``; ``timing`` events summed up, at
+most a line a second: :class:`TimingEcho`), the timing on exit. Warnings
 (stderr): what real time could not be had (SCHED_FIFO, mlockall), once.
 Must not hold cycle logic (gimbal_rt.cycle's) or protocol logic (gimbal_rt.fieldbus's).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -30,50 +36,139 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from gimbal_rt.control.controller import ControllerConfig
-from gimbal_rt.control.ipd import IpdConfig
-from gimbal_rt.cycle.clock import HelperGate, RealtimeClock, cpu_list, reserve_cpu
-from gimbal_rt.cycle.cycle import Cycle
-from gimbal_rt.cycle.inbox import GoalInbox
+from gimbal_rt.cycle.clock import RealtimeClock
+from gimbal_rt.cycle.cpu import cpu_list, reserve_cpu
+from gimbal_rt.cycle.cycle import SHUTDOWN, Cycle
+from gimbal_rt.cycle.gate import HelperGate
+from gimbal_rt.cycle.inbox import GoalInbox, Ticket
 from gimbal_rt.cycle.spec import CycleSpec
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
-from gimbal_rt.ftc.pipeline import FtcConfig
-from gimbal_rt.service.config import ServiceConfig
+from gimbal_rt.service.config import (
+    ServiceConfig,
+    describe_endpoints,
+    is_loopback,
+    session_endpoints,
+)
+from gimbal_rt.service.spec import build_spec
 from gimbal_rt.service.zenoh_io import (
+    ECHO_MAX,
     EventSink,
+    GoalWake,
     StateSink,
     ZenohIO,
     open_session,
     zenoh_config,
 )
 
-__all__ = ["Service", "build_spec", "format_event"]
+__all__ = ["Service", "format_event"]
 
 _QUIET = ("bridged",)  # event kinds published but not printed
 STOP_JOIN = 1.0  # s the main thread waits for the cycle's thread at shut-down
-
-
-def build_spec(cfg: ServiceConfig, gains: Any) -> CycleSpec:
-    """The cycle's controller side from the service configuration (q0 None: hold where it is)."""
-    dt = cfg.fieldbus.period
-    ctrl = ControllerConfig(mode=cfg.controller.mode,
-                            ipd=IpdConfig(torque_limit=cfg.torque_limit, dt=dt),
-                            ftc=FtcConfig(dt=dt))
-    planner = {"dt": dt, "sample_rate_hz": 1.0 / dt, **cfg.planner_table}
-    return CycleSpec(gains=gains, controller=ctrl, mode=cfg.controller.mode,
-                     feedforward=cfg.controller.feedforward, planner=planner, q0=None,
-                     dt=dt, overrun_limit=cfg.health.overruns, name=f"gimbal-rt run {cfg.id}",
-                     meta={"service_id": cfg.id, "config": cfg.source,
-                           "bus": asdict(cfg.bus)})
+STOP_WAIT = 1.5  # s the main thread waits for the controlled stop at shut-down (exit in 3 s)
 
 
 def format_event(msg: Mapping[str, Any]) -> str:
-    """One line per event: ``t=12.345s quick_stop cause='node 1: heartbeat lost'``."""
+    """One line per event: ``t=12.345s quick_stop cause='node 1: heartbeat lost'``; every value
+    cut to ECHO_MAX characters ("..."), so no input is echoed whole."""
     t = msg.get("t")
     head = f"t={t:.3f}s" if isinstance(t, int | float) else "t=-"
-    rest = " ".join(f"{k}={v!r}" if isinstance(v, str) else f"{k}={v}"
-                    for k, v in msg.items() if k not in ("k", "t", "kind"))
+    rest = " ".join(f"{str(k)[:ECHO_MAX]}={_cut(v)}" for k, v in msg.items()
+                    if k not in ("k", "t", "kind"))
     return f"{head} {msg.get('kind')}" + (f" {rest}" if rest else "")
+
+
+def _cut(v: Any) -> str:
+    if isinstance(v, str) and len(v) > ECHO_MAX:
+        v = v[:ECHO_MAX]  # the head only: never format the whole of a long string
+        return repr(v)[:ECHO_MAX - 3] + "..."
+    try:
+        text = repr(v) if isinstance(v, str) else str(v)
+    except (RecursionError, ValueError):  # too deep, an int of too many digits
+        text = f"<{type(v).__name__}>"
+    return text if len(text) <= ECHO_MAX else text[:ECHO_MAX - 3] + "..."
+
+
+class TimingEcho:
+    """The echo of the cycle's ``timing`` events (overruns, stalls): at most one line per
+    ``period`` s, counting what came since the last line, numbers rounded: ``t=12.345s timing:
+    12 overruns, 1 stall (40 cycles skipped) in the last 1.0 s, lateness up to 7.2 ms``. The
+    first event after a quiet ``period`` is printed at once; later ones are held until
+    :meth:`flush` (the main thread, every 0.2 s) or the next event finds the period over;
+    :meth:`close` prints what is held. Only the echo: the events are published and logged in
+    full elsewhere. Any thread (a lock); ``out`` is called outside it."""
+
+    def __init__(self, out: Callable[[str], None], period: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._out = out
+        self.period = period
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._last: float | None = None  # when the last line was printed
+        self._clear()
+
+    def _clear(self) -> None:
+        self._overruns = self._stalls = self._skipped = 0
+        self._late_us = 0.0
+        self._t: Any = None  # the newest event's t
+
+    def offer(self, msg: Mapping[str, Any]) -> None:
+        """One timing event: counted, printed if the period since the last line is over."""
+        late = msg.get("lateness_us")
+        skipped = msg.get("skipped")
+        with self._lock:
+            if isinstance(skipped, int) and not isinstance(skipped, bool):
+                self._stalls += 1
+                self._skipped += max(skipped, 0)
+            else:
+                self._overruns += 1
+            if isinstance(late, int | float) and math.isfinite(late):
+                self._late_us = max(self._late_us, float(late))
+            self._t = msg.get("t")
+            line = self._due(self._clock())
+        if line is not None:
+            self._out(line)
+
+    def flush(self) -> None:
+        """What is held, if the period since the last line is over."""
+        with self._lock:
+            line = self._due(self._clock())
+        if line is not None:
+            self._out(line)
+
+    def close(self) -> None:
+        """What is held, now."""
+        with self._lock:
+            line = self._line(self._clock()) if self._overruns + self._stalls else None
+        if line is not None:
+            self._out(line)
+
+    def _due(self, now: float) -> str | None:
+        if not self._overruns + self._stalls:
+            return None
+        if self._last is not None and now - self._last < self.period:
+            return None
+        return self._line(now)
+
+    def _line(self, now: float) -> str:
+        n = self._overruns + self._stalls
+        parts = []
+        if self._overruns:
+            parts.append(f"{self._overruns} overrun{'s' if self._overruns != 1 else ''}")
+        if self._stalls:
+            parts.append(f"{self._stalls} stall{'s' if self._stalls != 1 else ''} "
+                         f"({self._skipped} cycles skipped)")
+        text = ", ".join(parts)
+        if n > 1 and self._last is not None:
+            text += f" in the last {now - self._last:.1f} s"
+        if self._late_us > 0:
+            us = self._late_us
+            late = f"{us / 1e3:.1f} ms" if us >= 1e3 else f"{us:.0f} us"
+            text += f", lateness {'up to ' if n > 1 else ''}{late}"
+        t = self._t
+        head = f"t={t:.3f}s" if isinstance(t, int | float) and math.isfinite(t) else "t=-"
+        self._last = now
+        self._clear()
+        return f"{head} timing: {text}"
 
 
 class _WatchdogSink:
@@ -83,15 +178,21 @@ class _WatchdogSink:
     for ever, the process and its other threads live on: the hung loop systemd must catch."""
 
     def __init__(self, kick: Callable[[int], None],
-                 hang: threading.Event | None = None) -> None:
+                 hang: threading.Event | None = None,
+                 fail: threading.Event | None = None) -> None:
         self._kick = kick
         self._k = 0
         self._hang = hang
+        self._fail = fail
 
     def on_cycle(self, row: tuple[float, ...]) -> None:
         if self._hang is not None and self._hang.is_set():
             while True:
                 time.sleep(3600.0)
+        if self._fail is not None and self._fail.is_set():
+            self._fail.clear()
+            raise RuntimeError("test hook: an exception in the cycle "
+                               "(GIMBAL_RT_TEST_RAISE_SIGNAL)")
         self._k += 1
         self._kick(self._k)
 
@@ -132,6 +233,7 @@ class Service:
         self._stop = threading.Event()
         self._signal: str | None = None
         self._warned: set[str] = set()
+        self._timing_echo = TimingEcho(lambda line: self._out(line))  # at most a line a second
         self._closers: list[tuple[str, Callable[[], None]]] = []  # newest last
         self._cycle_error: BaseException | None = None
 
@@ -143,7 +245,9 @@ class Service:
 
     def _echo(self, msg: Mapping[str, Any]) -> None:
         # A stale TPDO1 bridged is routine on a loaded bus: counted in status, not printed.
-        if msg.get("kind") not in _QUIET:
+        if msg.get("kind") == "timing":  # a loaded machine raises them by the thousand
+            self._timing_echo.offer(msg)
+        elif msg.get("kind") not in _QUIET:
             self._out(format_event(msg))
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
@@ -207,9 +311,13 @@ class Service:
         self._closing("notify", notifier.close)
 
         # ---- zenoh first: an endpoint in use fails in milliseconds, before the drives move
-        where = " ".join(cfg.zenoh.listen or cfg.zenoh.connect)
-        session = open_session(zenoh_config(cfg.zenoh),
-                               ("listen " if cfg.zenoh.listen else "connect ") + where)
+        zconf = zenoh_config(cfg.zenoh)
+        zmode, zlisten, zconnect = session_endpoints(zconf.get_json)  # what the file + TOML say
+        where = describe_endpoints(zlisten, zconnect)
+        if cfg.zenoh.config_file and not zconnect and all(map(is_loopback, zlisten)):
+            self._warn(f"zenoh: {cfg.zenoh.config_file} given, but the session only listens "
+                       f"on loopback ({where}) and connects to nothing")
+        session = open_session(zconf, where)
         self._closing("zenoh session", session.close)
         self._check_stop()
 
@@ -227,7 +335,8 @@ class Service:
         inbox = GoalInbox()
         state_sink = StateSink(cfg.state_every)
         event_sink = EventSink()
-        sinks: list[Any] = [state_sink, event_sink]
+        goal_wake = GoalWake()  # the goal parser, woken after the cycle's work
+        sinks: list[Any] = [state_sink, event_sink, goal_wake]
 
         def close_sinks() -> None:
             for sink in sinks:
@@ -259,7 +368,8 @@ class Service:
             sinks.append(log_sink)
             hardware.frame_tap = log_sink.frame_tap
         watchdog = Watchdog(notifier)
-        sinks.append(_WatchdogSink(watchdog.kick, _test_hang(self._warn)))
+        sinks.append(_WatchdogSink(watchdog.kick, _test_hang(self._warn),
+                                   _test_raise(self._warn)))
         clock = RealtimeClock(cfg.fieldbus.period, priority=cfg.realtime.priority,
                               cpu=cpu, lock_memory=cfg.realtime.lock_memory,
                               cpu_dma_latency_us=cfg.realtime.cpu_dma_latency_us,
@@ -273,9 +383,15 @@ class Service:
             return {"drive_states": list(hardware.drive_states()),
                     "faults": [cause] if cause is not None else []}
 
-        io = ZenohIO(session, cfg.id, inbox, cycle.status, state_sink, event_sink,
+        def status() -> dict[str, Any]:
+            # the log's health beside the cycle's (gimbal_rt.log.sink.McapSink.health)
+            log = log_sink.health() if log_sink is not None else {"state": "off"}
+            return {**cycle.status(), "log": log}
+
+        self._closing("timing echo", self._timing_echo.close)  # after zenoh's last echo
+        io = ZenohIO(session, cfg.id, inbox, status, state_sink, event_sink,
                      cfg.state_hz, context=context,
-                     echo=self._echo, echo_line=self._out)
+                     echo=self._echo, echo_line=self._out, goals=goal_wake)
         # The helper threads' bursts (a goal's events echoed, published, logged) keep out of
         # the cycle's wake-up (measured: without, a goal every 100 ms moved lateness p99 from
         # 23-26 to 33-38 us), and run SCHED_FIFO 1 when the cycle runs SCHED_FIFO: not
@@ -285,6 +401,9 @@ class Service:
         io.gate = gate
         if log_sink is not None:
             log_sink.gate = gate
+            # the writer's end, at once: published, printed (the control goes on)
+            log_sink.on_failure(lambda h: event_sink.local("log_failed", {
+                "error": h["error"], "file": h["file"], "cycle": cycle.k}))
         self._closers = [c for c in self._closers if c[0] != "zenoh session"]
         self._closing("zenoh", io.close)  # io closes the session after its threads
         self._check_stop()
@@ -312,6 +431,9 @@ class Service:
         def stop_cycle() -> None:
             cycle_stop.set()
             thread.join(STOP_JOIN)
+            if thread.is_alive():  # hung: the drives are disabled from here all the same
+                self._warn(f"the cycle's thread did not end within {STOP_JOIN:g} s (hung in a "
+                           "cycle); disabling the drives from the main thread")
         self._closing("drives", hardware.close)  # after the cycle's last write
         thread.start()
         self._closing("cycle", stop_cycle)
@@ -328,7 +450,7 @@ class Service:
             log_sink.update_metadata(_log_start(hardware))
         state = cycle.status().get("state")
         q = ", ".join(f"{v:+.4f}" for v in hardware.q_meas)
-        self._out(f"ready: gimbal {cfg.id}, state {state}, q = [{q}] rad; zenoh {cfg.zenoh.mode}"
+        self._out(f"ready: gimbal {cfg.id}, state {state}, q = [{q}] rad; zenoh {zmode}"
                   f" on {where}: put gimbal/{cfg.id}/goal, query gimbal/{cfg.id}/command | "
                   f"status, subscribe gimbal/{cfg.id}/state | events")
         notifier.ready(f"gimbal {cfg.id}: {state}")
@@ -340,12 +462,20 @@ class Service:
         # signal the kernel delivers to another thread does not interrupt this wait (tried at
         # 1 s: the watchdog-hang hook of tests/test_deploy_notify.py then came up to 1 s late)
         while not self._stop.wait(0.2):
-            pass
+            self._timing_echo.flush()  # the timing counts held back, once their second is up
         if self._cycle_error is not None:
             notifier.stopping("cycle failed")
             raise self._cycle_error
         notifier.stopping(f"stopping ({self._signal})")
-        self._out(f"stopping ({self._signal}): drives to SWITCH ON DISABLED, closing zenoh")
+        self._out(f"stopping ({self._signal}): controlled stop, then the drives to SWITCH ON "
+                  "DISABLED (holding brakes), closing zenoh")
+        if thread.is_alive():
+            done = Ticket()
+            inbox.put({"command": SHUTDOWN}, done)
+            answer = done.wait(STOP_WAIT)
+            if answer is None or answer.get("pending"):
+                self._warn(f"controlled stop: not at rest and disabled within {STOP_WAIT:g} s "
+                           f"(state {cycle.state.value}); the drives' quick stop follows")
         stop_cycle()
         timing = cycle.status().get("timing", {})
         self._out("timing: " + " ".join(f"{k}={v}" for k, v in timing.items()))
@@ -366,21 +496,32 @@ class _ServiceHardware(FieldbusHardware):
         self.master.sync()
 
 
-def _test_hang(warn: Callable[[str], None]) -> threading.Event | None:
-    """Test hook, off unless ``GIMBAL_RT_TEST_HANG_SIGNAL`` names a signal (e.g. ``USR1``):
-    that signal then hangs the cycle's thread for good (tests/test_deploy_notify.py). Main
-    thread only (signal handlers)."""
-    name = os.environ.get("GIMBAL_RT_TEST_HANG_SIGNAL")
+def _test_signal(env: str, what: str, warn: Callable[[str], None]) -> threading.Event | None:
+    """A test hook, off unless the environment variable ``env`` names a signal (e.g. ``USR1``):
+    that signal then sets the returned event (main thread only: signal handlers)."""
+    name = os.environ.get(env)
     if not name:
         return None
     try:
         sig = signal.Signals[name if name.startswith("SIG") else "SIG" + name]
     except KeyError:
-        raise ValueError(f"GIMBAL_RT_TEST_HANG_SIGNAL: unknown signal {name!r}") from None
-    hang = threading.Event()
-    signal.signal(sig, lambda _s, _f: hang.set())
-    warn(f"test hook: {sig.name} hangs the cycle (GIMBAL_RT_TEST_HANG_SIGNAL)")
-    return hang
+        raise ValueError(f"{env}: unknown signal {name!r}") from None
+    event = threading.Event()
+    signal.signal(sig, lambda _s, _f: event.set())
+    warn(f"test hook: {sig.name} {what} ({env})")
+    return event
+
+
+def _test_hang(warn: Callable[[str], None]) -> threading.Event | None:
+    """``GIMBAL_RT_TEST_HANG_SIGNAL``: hangs the cycle's thread for good
+    (tests/test_deploy_notify.py)."""
+    return _test_signal("GIMBAL_RT_TEST_HANG_SIGNAL", "hangs the cycle", warn)
+
+
+def _test_raise(warn: Callable[[str], None]) -> threading.Event | None:
+    """``GIMBAL_RT_TEST_RAISE_SIGNAL``: each such signal raises one exception in the next cycle
+    (tests/test_controlled_stop.py)."""
+    return _test_signal("GIMBAL_RT_TEST_RAISE_SIGNAL", "raises an exception in the cycle", warn)
 
 
 class _Stopped(Exception):

@@ -6,8 +6,9 @@ virtual bus (``--bus embedded``, the default), or on a real bus (``-i/-c``). Mus
 simulation logic.
 
 Everything a user can get wrong is checked before the bus is opened and the run starts: the
-options, that ``--summary`` can be written, the scenario, its gains file, and that the run's
-per-cycle record fits in the memory available.
+options, that ``--summary`` can be written, the scenario, its gains file, the ``--plant`` file
+(the simulated gimbal, over the scenario's ``[plant]``; the controller's model stays the
+shipped parameters), and that the run's per-cycle record fits in the memory available.
 """
 
 from __future__ import annotations
@@ -42,6 +43,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="also write every cycle of the run as MCAP to this file "
                                  "(gimbal-rt replay / report read it), on every --bus")
     p.add_argument("--summary", help="also write the summary as JSON to this file")
+    p.add_argument("--plant", metavar="FILE",
+                   help="parameter file of the simulated gimbal (format of "
+                        "gimbal_rt/data/gimbal_params.toml, with friction; over the scenario's "
+                        "[plant]); the controller's model stays the shipped one. Not with "
+                        "--bus external (there: drive-emulator --plant)")
     p.add_argument("--realtime", action="store_true",
                    help="pace the cycles to the wall clock instead of lockstep")
     p.set_defaults(func=run)
@@ -90,14 +96,17 @@ def _load_gains(scenario: Scenario) -> Gains | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gimbal_rt.cli import check_writable
+    from gimbal_rt.cliutil import check_writable
     from gimbal_rt.sim.runner import run_scenario
-    from gimbal_rt.sim.scenario import load_scenario
-    from gimbal_rt.sim.summary import _json_default, format_summary
+    from gimbal_rt.sim.scenario import load_scenario, with_plant
+    from gimbal_rt.sim.summary import format_summary, json_default
 
     bus_given = args.interface is not None or args.channel is not None
     if args.bus == "none" and bus_given:
         raise ValueError("-i/-c: give either --bus none or a bus (-i/-c), not both")
+    if args.plant is not None and args.bus == "external":
+        raise ValueError("--plant: not with --bus external: the drives there simulate their own "
+                         "plant (give it to drive-emulator --plant)")
     if args.out is not None:  # every cycle to MCAP (gimbal_rt.log), same arguments
         from functools import partial
 
@@ -106,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         run_scenario = partial(run_scenario_logged, out=check_out(args.out))  # noqa: F811
     if args.summary is not None:
         check_writable(args.summary, "--summary")
-    scenario = load_scenario(args.scenario)
+    scenario = with_plant(load_scenario(args.scenario), args.plant)
     gains = _load_gains(scenario)
     _check_memory(scenario)
     if args.bus == "external" and args.interface is None:
@@ -118,6 +127,6 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(result.summary))
     if args.summary is not None:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2,
-                                                 default=_json_default) + "\n")
+                                                 default=json_default) + "\n")
         print(f"summary written to {args.summary}", file=sys.stderr)
     return 0

@@ -13,6 +13,9 @@ sensors are latched from the plant state at t_k, the controller computes tau_k f
 tau_k acts over [t_{k+1}, t_{k+2}]). Scenario goals enter the cycle's inbox at their cycle, as
 zenoh goals do in the service. Mode "drive-pid" runs on the hardware in position mode: the
 drives' own CSP cascades (drive_emulator.cascade, over the bus or busless) close the loop.
+The plant (``Scenario.plant``, from ``[plant] file`` or ``--plant``) is what the hardware
+simulates; the controller's model stays ``params`` (default: the shipped parameters); the
+summary records both hashes (``model_hash``, ``plant_hash``).
 Must not write files or log, and must not hold cycle logic.
 """
 
@@ -39,14 +42,14 @@ from gimbal_rt.cycle import (
 )
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
 from gimbal_rt.hardware import Hardware
-from gimbal_rt.model import GimbalParams, default_params
+from gimbal_rt.model import GimbalParams, Plant, default_params
 from gimbal_rt.sim.hardware import ModelHardware, embedded_hardware, external_hardware
 from gimbal_rt.sim.scenario import DT, Scenario
 from gimbal_rt.sim.summary import Metrics, MetricsSink
 from gimbal_rt.synthesis.gains import Gains, default_gains, load_gains
 
 __all__ = ["SimRunner", "SimResult", "Hook", "BUSES", "run_scenario", "sim_hardware",
-           "spec_from_scenario", "scenario_gains"]
+           "spec_from_scenario", "scenario_gains", "plant_params", "plant_hash"]
 
 #: Called once per cycle with the row just recorded (values in record.COLUMNS order).
 Hook = Callable[[tuple[float, ...]], None]
@@ -101,7 +104,28 @@ def spec_from_scenario(scenario: Scenario, gains: Gains | None = None,
         meta={"scenario": sc.source, "seed": sc.seed})
 
 
-def _bus(bus: Bus | bool) -> str:
+def plant_params(scenario: Scenario, params: GimbalParams | None = None) -> GimbalParams:
+    """What the simulated gimbal is: the scenario's plant, else the model ``params`` (default:
+    the shipped parameters)."""
+    if scenario.plant is not None:
+        return scenario.plant
+    return params if params is not None else default_params()
+
+
+def plant_hash(scenario: Scenario, hardware: Hardware) -> str | None:
+    """The identity hash of the plant ``hardware`` simulates: its own plant's (busless model,
+    embedded drives); drives of another process: the scenario's plant, which they were told
+    to run (``drive-emulator --scenario``), else None (unknown, e.g. real drives)."""
+    plant = getattr(hardware, "plant", None)
+    if plant is None:
+        plant = getattr(getattr(hardware, "emulator", None), "plant", None)
+    if isinstance(plant, Plant):
+        return plant.params.hash
+    return scenario.plant.hash if scenario.plant is not None else None
+
+
+def bus_kind(bus: Bus | bool) -> str:
+    """The ``--bus`` kind of ``bus`` (True: embedded, False: none); ValueError if unknown."""
     if bus is True:
         return "embedded"
     if bus is False:
@@ -124,17 +148,19 @@ def sim_hardware(scenario: Scenario, bus: Bus | bool = "embedded", interface: st
       ``drive-emulator`` process or real drives), lockstep or ``realtime``.
 
     Mode "drive-pid": the drives in CSP (position targets, their own cascade); else CST.
-    ``report``: print the master's start-up bus-load table.
+    ``report``: print the master's start-up bus-load table. The simulated gimbal is
+    :func:`plant_params` (the scenario's plant, else ``params``); ``"external"``'s is the
+    drives' own.
     """
-    b = _bus(bus)
-    params = params if params is not None else default_params()
+    b = bus_kind(bus)
+    plant = plant_params(scenario, params)
     position = scenario.mode == "drive-pid"
     if b == "none":
         if interface not in (None, "virtual") or channel is not None:
             raise ValueError("-i/-c: give either --bus none or a bus (-i/-c), not both")
-        return ModelHardware(scenario, params, position_mode=position)
+        return ModelHardware(scenario, plant, position_mode=position)
     if b == "embedded":
-        return embedded_hardware(scenario, params, interface=interface or "virtual",
+        return embedded_hardware(scenario, plant, interface=interface or "virtual",
                                  channel=channel, bitrate=bitrate, report=report,
                                  position_mode=position)
     if interface is None:
@@ -164,7 +190,8 @@ class SimRunner:
         self.hook = hook
         self.extra_sinks = list(sinks)
         if hardware is None:
-            hardware = ModelHardware(sc, self.params, position_mode=sc.mode == "drive-pid")
+            hardware = ModelHardware(sc, plant_params(sc, self.params),
+                                     position_mode=sc.mode == "drive-pid")
         self.hardware = hardware
         self.sensors = getattr(hardware, "sensors", None)
         self.clock = (RealtimeClock(DT, cpu_dma_latency_us=0) if realtime  # as the service
@@ -197,6 +224,8 @@ class SimRunner:
         if isinstance(hw, FieldbusHardware):
             summary["fieldbus"] = {"missed_tpdo": hw.missed,
                                    "bus_load": _load_dict(hw.master.load)}
+        summary["model_hash"] = self.params.hash
+        summary["plant_hash"] = plant_hash(sc, hw)
         summary["deadline_misses"] = self.cycle.timing.misses
         summary["realtime"] = self.realtime
         if self.realtime:

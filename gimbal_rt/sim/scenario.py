@@ -25,14 +25,17 @@ Beyond the basic keys (all optional, defaults in brackets):
 - ``[sensors]``: any field of drive_emulator.sensors.SensorConfig (resolutions, noise);
 - ``[initial] qd`` (rad/s [0, 0, 0]); ``[[sine]] phase`` (rad [0]); ``[[fault]] end`` may be
   left out (the fault lasts to the end of the run);
-- ``[planner]``: any field of gimbal_rt.planner.PlannerConfig (checked by it).
+- ``[planner]``: any field of gimbal_rt.planner.PlannerConfig (checked by it);
+- ``[plant] file``: the plant's parameter file (gimbal_rt.model.load_params' format, relative
+  to the scenario), loaded and checked here: what the simulated gimbal (busless model or
+  emulated drives) is, apart from the model the controller believes [the shipped parameters].
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,10 +43,10 @@ from drive_emulator.sensors import SensorConfig, SensorFault
 from gimbal_rt.control.controller import ControllerConfig
 from gimbal_rt.control.ipd import FHA_MAX_TORQUE_NM, IpdConfig
 from gimbal_rt.ftc.pipeline import FtcConfig
-from gimbal_rt.model.params import read_toml
+from gimbal_rt.model.params import GimbalParams, ParamsError, load_params, read_toml
 
 __all__ = ["Scenario", "ScenarioError", "Setpoint", "Sine", "GoalEvent", "load_scenario",
-           "scenario_from_dict", "MODES"]
+           "scenario_from_dict", "with_plant", "MODES"]
 
 MODES = ("lpv", "lpv-ftc", "drive-pid")
 DT = 1e-3
@@ -96,6 +99,9 @@ class Scenario:
     goals: tuple[GoalEvent, ...] = ()
     planner: Mapping[str, Any] = field(default_factory=dict)
     source: str = "scenario"
+    #: The simulated plant's parameters (``[plant] file``); None: the shipped ones.
+    plant: GimbalParams | None = None
+    plant_path: str | None = None
 
     @property
     def cycles(self) -> int:
@@ -247,7 +253,7 @@ class _Ctx:
 # ---------------------------------------------------------------------------- parsing
 
 _TOP = ("name", "duration", "seed", "initial", "controller", "ftc", "sensors", "planner", "goal",
-        "setpoint", "sine", "fault")
+        "setpoint", "sine", "fault", "plant")
 _CONTROLLER = ("mode", "torque_limit", "feedforward", "bumpless", "region_hysteresis",
                "anti_windup", "gains", "delay_cycles")
 _FTC = tuple(f.name for f in fields(FtcConfig) if f.name != "dt")
@@ -389,13 +395,34 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "scenario") -> Sce
         raise c.err("controller.feedforward", "not available with mode \"drive-pid\" (the "
                     "drives' cascade has no torque feed-forward input)")
 
+    pt = c.table(data.get("plant", {}), "plant")
+    c.known(pt, ("file",), "plant")
+    plant_path = c.string(pt, "file", "plant", None)
+    if "plant" in data and plant_path is None:
+        raise c.err("plant.file", "missing (required in a [plant] table)")
+    plant = None
+    if plant_path is not None:
+        pp = Path(plant_path)
+        try:
+            plant = load_params(pp if pp.is_absolute() else Path(source).parent / pp)
+        except ParamsError as exc:
+            raise c.err("plant.file", str(exc)) from None
+
     return Scenario(name=name, duration=duration, seed=seed, q0=q0, qd0=qd0, mode=mode,
                     controller=controller, sensors=sensors, feedforward=feedforward,
                     gains_path=gains_path, setpoints=tuple(setpoints), sines=tuple(sines),
                     faults=tuple(faults), goals=tuple(goals), planner=dict(planner_tbl),
-                    source=source)
+                    source=source, plant=plant, plant_path=plant_path)
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file."""
     return scenario_from_dict(read_toml(path, ScenarioError), str(path))
+
+
+def with_plant(scenario: Scenario, path: str | Path | None) -> Scenario:
+    """``scenario`` on the plant file ``path`` (``--plant``: over its ``[plant]``, if any);
+    None: unchanged. ParamsError naming the file and key."""
+    if path is None:
+        return scenario
+    return replace(scenario, plant=load_params(path), plant_path=str(path))

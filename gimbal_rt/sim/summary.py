@@ -342,10 +342,11 @@ def format_summary(summary: dict[str, Any]) -> str:
             lines.append(f"ftc axis {s['axis']} {s['sensor']}: gamma {s['gamma']:.4f} "
                          f"(injected {s['gamma_injected']:.4f}), offset {s['offset']:.4f} "
                          f"(injected {s['offset_injected']:.4f})")
-    return "\n".join(lines) + "\n" + json.dumps(summary, indent=2, default=_json_default)
+    return "\n".join(lines) + "\n" + json.dumps(summary, indent=2, default=json_default)
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps``' ``default`` for a summary: numpy scalars as Python numbers."""
     if isinstance(o, np.floating | np.integer):
         return o.item()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -37,7 +37,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gimbal_rt.cli import check_writable
+    from gimbal_rt.cliutil import check_writable
     from gimbal_rt.model import ParamsError, load_params
     from gimbal_rt.synthesis.design import synthesize
     from gimbal_rt.synthesis.gains import save_gains

@@ -11,6 +11,11 @@ Controllers (thesis 3.3, Appendix B), on the I-PD augmented plant (Eq 3.13, 3.14
   q2), K_i = W_i P^-1 (Eq 3.18-3.22); scheduled by Eq 3.23-3.24 (``ControllerGains.k2``);
 - link 3: LTI (Eq 3.25-3.27).
 Every link gets the decay, cone and maximum-speed LMIs (the thesis put the cone on link 2 only).
+A spec's ``uncertainty`` multiplies each controller vertex by every combination of its ends
+(:func:`uncertain_vertices`): input gain b_i / s for inertia factor s, viscous part of theta_b
+scaled by v / s, link 2's theta_2 by the gravity factor; the Coriolis part of theta_b (b_i c_ii,
+unchanged when the inertias scale together) is kept. Link 2's vertices of one scheduling gain
+share that gain, so K(h) holds on every plant of the box whatever theta_2's true scale.
 
 Observers (thesis 5.2-5.3, Appendix C) by duality (Eq 5.10-5.12): A -> A^T, B -> C^T, L = K^T,
 so the error dynamics A + L C are the dual closed loop. For C = I and C = [1 0]:
@@ -41,8 +46,8 @@ from gimbal_rt.synthesis.gains import (
     model_numbers,
 )
 from gimbal_rt.synthesis.lmi import Region, SynthesisError, Vertex, synthesize_state_feedback
-from gimbal_rt.synthesis.spec import DesignSpec, LoopSpec, default_spec
-from gimbal_rt.synthesis.verify import augmented, verify_all
+from gimbal_rt.synthesis.spec import DesignSpec, LoopSpec, Uncertainty, default_spec
+from gimbal_rt.synthesis.verify import augmented, uncertain_vertices, verify_all
 
 if TYPE_CHECKING:
     from gimbal_rt.model import GimbalParams
@@ -59,25 +64,39 @@ def _region(loop: LoopSpec) -> Region:
     return Region(loop.alpha, loop.max_pole_speed, loop.cone_deg)
 
 
+def _scale(loop: LoopSpec) -> tuple[float, float, float]:
+    """[q, qd, xi] at a pole speed alpha: qd ~ alpha q, xi ~ q / alpha (the solver's retry)."""
+    return (1.0, loop.alpha, 1.0 / loop.alpha)
+
+
 def _b3(b: float) -> FloatArray:
     return np.array([[0.0], [b], [0.0]])
+
+
+def _vertices(cm: ControlModel, link: int, unc: Uncertainty) -> tuple[list[Vertex], int]:
+    """The LMI vertices of ``link`` and how many in a row share one of link 2's gains."""
+    rows = uncertain_vertices(cm, link, unc)
+    # link 2's rows come in 4 runs, one per scheduling vertex (links 1 and 3 have one gain)
+    per_gain = len(rows) // 4 if link == 2 and unc.widens(2) else 1
+    b = cm.b[link - 1]
+    return [Vertex(n, t, augmented(ta, tb), None if bi == b else _b3(bi))
+            for n, t, ta, tb, bi in rows], per_gain
 
 
 def design_controllers(cm: ControlModel, spec: DesignSpec) -> ControllerGains:
     """The three I-PD state feedbacks (Appendix B, with the cone on every link)."""
     c1, c2, c3 = spec.controller
-    r1 = synthesize_state_feedback(
-        [Vertex("theta1_min", cm.theta1_min, augmented(0.0, cm.theta1_min)),
-         Vertex("theta1_max", cm.theta1_max, augmented(0.0, cm.theta1_max))],
-        _b3(cm.b[0]), _region(c1), design="controller", link=1)
+    unc = spec.uncertainty
+    v1, _ = _vertices(cm, 1, unc)
+    r1 = synthesize_state_feedback(v1, _b3(cm.b[0]), _region(c1), design="controller", link=1,
+                                   scale=_scale(c1))
     th = (cm.theta2_neg[0], cm.theta2_neg[1], cm.theta2_pos[0], cm.theta2_pos[1])
-    names = ("neg.theta_min", "neg.theta_max", "pos.theta_min", "pos.theta_max")
-    r2 = synthesize_state_feedback(
-        [Vertex(n, t, augmented(t, cm.theta3)) for n, t in zip(names, th, strict=True)],
-        _b3(cm.b[1]), _region(c2), gain_of=lambda i: i, design="controller", link=2)
-    r3 = synthesize_state_feedback(
-        [Vertex("lti", math.nan, augmented(0.0, cm.theta_link3))],
-        _b3(cm.b[2]), _region(c3), design="controller", link=3)
+    v2, per = _vertices(cm, 2, unc)
+    r2 = synthesize_state_feedback(v2, _b3(cm.b[1]), _region(c2), gain_of=lambda i: i // per,
+                                   design="controller", link=2, scale=_scale(c2))
+    v3, _ = _vertices(cm, 3, unc)
+    r3 = synthesize_state_feedback(v3, _b3(cm.b[2]), _region(c3), design="controller", link=3,
+                                   scale=_scale(c3))
     k2 = [k.ravel() for k in r2.gains]
     return ControllerGains(
         k1=r1.gains[0].ravel(),

@@ -69,11 +69,16 @@ class Region:
 
 @dataclass(frozen=True)
 class Vertex:
-    """One polytope vertex: its name, the varying parameter there, and its A matrix."""
+    """One polytope vertex: its name, the varying parameter there, its A matrix and, where the
+    input gain is uncertain too, its own B (None: the synthesis' common B)."""
 
     name: str
     theta: float
     a: FloatArray
+    b: FloatArray | None = None
+
+    def b_or(self, b: FloatArray) -> FloatArray:
+        return self.b if self.b is not None else b
 
 
 def _bmat(blocks: list[list[Any]]) -> Any:
@@ -146,14 +151,15 @@ def synthesize_state_feedback(
     *,
     design: str,
     link: int,
+    scale: Sequence[float] | None = None,
 ) -> LmiResult:
     """Least-gain K_j with every vertex's closed loop A_i + B K_{g(i)} in ``region``.
 
     ``gain_of(i)`` maps vertex i to its gain variable (default: one robust K for all vertices).
+    ``scale``: a diagonal state scaling for one retry when the solver fails numerically (the
+    retry's least gain is measured on the scaled state; the region and the checks are the same).
     Raises :class:`SynthesisError` naming the vertex and constraint that cannot be met.
     """
-    n = vertices[0].a.shape[0]
-    m = b.shape[1]
     g_of = gain_of or (lambda i: 0)
     n_gains = max(g_of(i) for i in range(len(vertices))) + 1
     nominal = region
@@ -163,22 +169,21 @@ def synthesize_state_feedback(
             f"{region.describe('max_speed')}", design=design, link=link,
             vertex=vertices[0].name if len(vertices) == 1 else "all", constraint="decay/max_speed")
     tight = region.tightened()
-    p = cp.Variable((n, n), symmetric=True)
-    ws = [cp.Variable((m, n)) for _ in range(n_gains)]
-    mus = cp.Variable(n_gains)
-    cons: list[Any] = [p >> np.eye(n)]
-    for j, w in enumerate(ws):
-        cons.append(_sym(cp.bmat([[mus[j] * np.eye(m), w], [w.T, p]])) >> 0)
-    for i, v in enumerate(vertices):
-        for f in region_lmis(v.a, b, p, ws[g_of(i)], tight).values():
-            cons.append(f << 0)
-    prob = cp.Problem(cp.Minimize(cp.sum(mus)), cons)
-    status = _solve(prob)
-    if p.value is None or any(w.value is None for w in ws):
+    status, pv, wv = _least_gain(vertices, b, tight, g_of, n_gains)
+    t = None
+    if pv is None and scale is not None:
+        # Clarabel's NumericalError on a badly scaled problem (fast poles: K spans 1e0-1e4):
+        # the same region on the state z = T^-1 x, T = diag(scale), which similarity keeps.
+        t = np.diag(np.asarray(scale, dtype=np.float64))
+        ti = np.diag(1.0 / np.asarray(scale, dtype=np.float64))
+        scaled = [Vertex(v.name, v.theta, ti @ v.a @ t, ti @ v.b_or(b)) for v in vertices]
+        status, pv, wv = _least_gain(scaled, ti @ b, tight, g_of, n_gains)
+        if pv is not None:
+            # back to x: P_x = T P_z T, W_x = W_z T (so K_x = W_x P_x^-1 = K_z T^-1)
+            pv, wv = t @ pv @ t, [w @ t for w in wv]
+    if pv is None:
         _diagnose(vertices, b, nominal, g_of, n_gains, design=design, link=link, status=status)
-    pv = np.array(p.value, dtype=np.float64)
-    pv = 0.5 * (pv + pv.T)
-    wv = [np.array(w.value, dtype=np.float64) for w in ws]
+    assert pv is not None
     # K = W P^-1 (Eq 3.17); P is symmetric, so K^T = P^-1 W^T.
     ks = tuple(np.asarray(np.linalg.solve(pv, wj.T).T, dtype=np.float64) for wj in wv)
     worst = recheck(vertices, b, nominal, pv, wv, g_of)
@@ -194,12 +199,35 @@ def synthesize_state_feedback(
     return LmiResult(pv, ks, status, worst)
 
 
+def _least_gain(vertices: Sequence[Vertex], b: FloatArray, tight: Region,
+                g_of: Callable[[int], int], n_gains: int) -> tuple[
+                    str, FloatArray | None, list[FloatArray]]:
+    """Solve the least-gain problem; (status, P, [W_j]) with P None if the solver gave none."""
+    n = vertices[0].a.shape[0]
+    m = b.shape[1]
+    p = cp.Variable((n, n), symmetric=True)
+    ws = [cp.Variable((m, n)) for _ in range(n_gains)]
+    mus = cp.Variable(n_gains)
+    cons: list[Any] = [p >> np.eye(n)]
+    for j, w in enumerate(ws):
+        cons.append(_sym(cp.bmat([[mus[j] * np.eye(m), w], [w.T, p]])) >> 0)
+    for i, v in enumerate(vertices):
+        for f in region_lmis(v.a, v.b_or(b), p, ws[g_of(i)], tight).values():
+            cons.append(f << 0)
+    prob = cp.Problem(cp.Minimize(cp.sum(mus)), cons)
+    status = _solve(prob)
+    if p.value is None or any(w.value is None for w in ws):
+        return status, None, []
+    pv = np.array(p.value, dtype=np.float64)
+    return status, 0.5 * (pv + pv.T), [np.array(w.value, dtype=np.float64) for w in ws]
+
+
 def recheck(vertices: Sequence[Vertex], b: FloatArray, region: Region, p: FloatArray,
             ws: Sequence[FloatArray], g_of: Callable[[int], int]) -> dict[tuple[str, str], float]:
     """Largest eigenvalue of every nominal-region LMI at the numerical solution (must be < 0)."""
     out: dict[tuple[str, str], float] = {}
     for i, v in enumerate(vertices):
-        for name, f in region_lmis(v.a, b, p, ws[g_of(i)], region).items():
+        for name, f in region_lmis(v.a, v.b_or(b), p, ws[g_of(i)], region).items():
             out[(v.name, name)] = float(np.linalg.eigvalsh(f).max())
     return out
 
@@ -215,7 +243,7 @@ def _diagnose(vertices: Sequence[Vertex], b: FloatArray, region: Region,
     cons: list[Any] = [p >> np.eye(n), cp.trace(p) <= 1e6 * n]
     slacks: list[tuple[str, str, Any]] = []
     for i, v in enumerate(vertices):
-        for name, f in region_lmis(v.a, b, p, ws[g_of(i)], region).items():
+        for name, f in region_lmis(v.a, v.b_or(b), p, ws[g_of(i)], region).items():
             s = cp.Variable(nonneg=True)
             cons.append(f << s * np.eye(f.shape[0]))
             slacks.append((v.name, name, s))

@@ -7,7 +7,9 @@ Runs on every synthesis and in the tests; works on a loaded gains file just as w
   goes through the scheduling function: K(h(q2)) at the A(theta2(q2)) that produced h;
 - discrete time at the spec's sample time with the fieldbus delay (torque computed from the
   TPDO of SYNC k acts from SYNC k + delay): the delay-augmented closed loop is stable and its
-  dominant poles are where the continuous design put them (relative shift <= DOMINANT_TOL);
+  dominant poles are where the continuous design put them (relative shift <= the spec's
+  ``dominant_tolerance``, default DOMINANT_TOL); with a spec ``uncertainty``, the controllers
+  are checked so at every vertex of the widened polytope too (:func:`uncertain_vertices`);
 - observers are slow on purpose: every default observer's slowest error pole is in
   [alpha, (1 + OBSERVER_SLOW_TOL) alpha] at every vertex (the FTC needs them slower than the
   fault estimation, thesis Fig 5.10).
@@ -26,13 +28,13 @@ from scipy.linalg import expm
 from gimbal_rt.model import ControlModel
 from gimbal_rt.synthesis.gains import ControllerGains, ObserverGains, ObserverLink, RegionReport
 from gimbal_rt.synthesis.lmi import SynthesisError
-from gimbal_rt.synthesis.spec import DesignSpec, LoopSpec
+from gimbal_rt.synthesis.spec import DOMINANT_TOL, DesignSpec, LoopSpec, Uncertainty
 
 __all__ = ["VerificationError", "DOMINANT_TOL", "OBSERVER_SLOW_TOL", "GRID", "verify_all",
-           "augmented", "delay_closed_loop", "region_violation", "controller_grid"]
+           "augmented", "delay_closed_loop", "region_violation", "controller_grid",
+           "uncertain_vertices"]
 
 FloatArray = NDArray[np.float64]
-DOMINANT_TOL = 0.05  # discrete dominant poles within 5 % of the continuous ones
 OBSERVER_SLOW_TOL = 0.20  # slowest observer pole at most 20 % faster than alpha
 GRID = 801  # points of each parameter grid
 _EPS = 1e-9  # relative numerical tolerance of the eigenvalue checks
@@ -116,25 +118,26 @@ def _dominant_shift(poles_c: NDArray[np.complex128], poles_d: NDArray[np.complex
     return worst
 
 
-def _describe(loop: LoopSpec, check: str) -> str:
+def _describe(loop: LoopSpec, check: str, tol: float) -> str:
     return {
         "decay": f"decay Re(s) <= -{loop.alpha:.6g} rad/s",
         "max_speed": f"maximum pole speed {loop.max_pole_speed:.6g} rad/s",
         "cone": f"damping cone {loop.cone_deg:.6g} deg",
         "discrete": "discrete stability with the fieldbus delay",
-        "dominant": f"dominant poles within {DOMINANT_TOL:.0%} in discrete time",
+        "dominant": f"dominant poles within {tol:.0%} in discrete time",
         "slow": f"observer slowest pole <= {1 + OBSERVER_SLOW_TOL:.2f} alpha",
     }[check]
 
 
 def _report(design: str, link: int, pts: list[_Point], loop: LoopSpec,
-            summary: str | None = None, *, slow_check: bool = False) -> list[RegionReport]:
+            summary: str | None = None, *, slow_check: bool = False,
+            tol: float = DOMINANT_TOL) -> list[RegionReport]:
     """Check every point against the region and make one report per point (plus the grid)."""
     for pt in pts:
         check = region_violation(pt.poles, loop)
         if check is None and not pt.radius < 1.0:
             check = "discrete"
-        if check is None and not pt.shift <= DOMINANT_TOL:
+        if check is None and not pt.shift <= tol:
             check = "dominant"
         if check is None and slow_check and not (
                 float(np.min(-pt.poles.real)) <= loop.alpha * (1.0 + OBSERVER_SLOW_TOL)):
@@ -142,7 +145,7 @@ def _report(design: str, link: int, pts: list[_Point], loop: LoopSpec,
         if check is not None:
             raise VerificationError(
                 f"{design} link {link}, vertex {pt.name} (theta = {pt.theta:.6g}): "
-                f"{_describe(loop, check)} not met; poles {np.round(pt.poles, 4).tolist()}, "
+                f"{_describe(loop, check, tol)} not met; poles {np.round(pt.poles, 4).tolist()}, "
                 f"discrete radius {pt.radius:.6f}, dominant shift {pt.shift:.2%}",
                 design=design, link=link, vertex=pt.name, constraint=check)
 
@@ -168,6 +171,36 @@ def _report(design: str, link: int, pts: list[_Point], loop: LoopSpec,
     return out
 
 
+def uncertain_vertices(cm: ControlModel, link: int, unc: Uncertainty) -> list[
+        tuple[str, float, float, float, float]]:
+    """Controller vertices of ``link`` as (name, theta, theta_a, theta_b, b), the model's first
+    (in the order of the thesis' polytope), each followed, when ``unc`` is not nominal, by
+    every combination of its ends (inertia x viscous, x gravity on link 2)."""
+    b = cm.b[link - 1]
+    if link == 1:
+        base = [("theta1_min", cm.theta1_min, 0.0, cm.theta1_min),
+                ("theta1_max", cm.theta1_max, 0.0, cm.theta1_max)]
+    elif link == 2:
+        th = (cm.theta2_neg[0], cm.theta2_neg[1], cm.theta2_pos[0], cm.theta2_pos[1])
+        names = ("neg.theta_min", "neg.theta_max", "pos.theta_min", "pos.theta_max")
+        base = [(n, t, t, cm.theta3) for n, t in zip(names, th, strict=True)]
+    else:
+        base = [("lti", math.nan, 0.0, cm.theta_link3)]
+    if not unc.widens(link):
+        return [(n, t, ta, tb, b) for n, t, ta, tb in base]
+    visc = -b * cm.f_v  # the viscous part of theta_b at the model
+    grav = unc.gravity if link == 2 else (1.0,)
+    out = []
+    for n, t, ta, tb in base:
+        for s in unc.inertia:
+            for v in unc.viscous:
+                for g in grav:
+                    out.append((f"{n} (J x{s:g}, f_v x{v:g}" + (f", g x{g:g})" if link == 2
+                                                               else ")"),
+                                t, ta * g, tb - visc + visc * v / s, b / s))
+    return out
+
+
 def controller_grid(cm: ControlModel, n: int = GRID) -> FloatArray:
     """q2 grid for link 2: both regions, the clamp band and the region boundaries exactly."""
     c = cm.q2_clamp
@@ -179,29 +212,28 @@ def _controller_points(cm: ControlModel, ctrl: ControllerGains, spec: DesignSpec
                        link: int) -> list[_Point]:
     dt, d = spec.sample_time, spec.delay_cycles
     b = cm.b[link - 1]
-    pts: list[tuple[str, float, float, float, FloatArray]] = []  # name, theta, ta, tb, K
+    # name, theta, ta, tb, b, K
+    pts: list[tuple[str, float, float, float, float, FloatArray]] = []
+    verts = uncertain_vertices(cm, link, spec.uncertainty)
     if link == 1:
-        pts += [("theta1_min", cm.theta1_min, 0.0, cm.theta1_min, ctrl.k1),
-                ("theta1_max", cm.theta1_max, 0.0, cm.theta1_max, ctrl.k1)]
+        pts += [(n, t, ta, tb, bi, ctrl.k1) for n, t, ta, tb, bi in verts]
         for th in np.linspace(cm.theta1_min, cm.theta1_max, 41):
-            pts.append(("grid", float(th), 0.0, float(th), ctrl.k1))
+            pts.append(("grid", float(th), 0.0, float(th), b, ctrl.k1))
     elif link == 2:
-        for region, name in ((ctrl.neg, "neg"), (ctrl.pos, "pos")):
-            pts += [(f"{name}.theta_min", region.theta_min, region.theta_min, cm.theta3,
-                     region.k_min),
-                    (f"{name}.theta_max", region.theta_max, region.theta_max, cm.theta3,
-                     region.k_max)]
+        gains = {"neg.theta_min": ctrl.neg.k_min, "neg.theta_max": ctrl.neg.k_max,
+                 "pos.theta_min": ctrl.pos.k_min, "pos.theta_max": ctrl.pos.k_max}
+        pts += [(n, t, ta, tb, bi, gains[n.split(" ")[0]]) for n, t, ta, tb, bi in verts]
         for q2 in controller_grid(cm):
             th = cm.theta2(float(q2))  # the A(theta) that produced h ...
-            pts.append(("grid", th, th, cm.theta3, ctrl.k2(float(q2))))  # ... and K(h)
+            pts.append(("grid", th, th, cm.theta3, b, ctrl.k2(float(q2))))  # ... and K(h)
     else:
-        pts.append(("lti", math.nan, 0.0, cm.theta_link3, ctrl.k3))
-    bvec = np.array([0.0, b, 0.0])
-    mats = np.array([augmented(ta, tb) + np.outer(bvec, k) for _, _, ta, tb, k in pts])
+        pts += [(n, t, ta, tb, bi, ctrl.k3) for n, t, ta, tb, bi in verts]
+    mats = np.array([augmented(ta, tb) + np.outer([0.0, bi, 0.0], k)
+                     for _, _, ta, tb, bi, k in pts])
     poles_all = _eig(mats)
     out = []
-    for (name, th, ta, tb, k), poles in zip(pts, poles_all, strict=True):
-        f = delay_closed_loop(ta, tb, b, k, dt, d)
+    for (name, th, ta, tb, bi, k), poles in zip(pts, poles_all, strict=True):
+        f = delay_closed_loop(ta, tb, bi, k, dt, d)
         z = _eig(f)
         out.append(_Point(name, th, poles, float(np.max(np.abs(z))),
                           _dominant_shift(poles, z, dt)))
@@ -257,7 +289,8 @@ def verify_all(cm: ControlModel, spec: DesignSpec, ctrl: ControllerGains,
     for link in (1, 2, 3):
         pts = _controller_points(cm, ctrl, spec, link)
         reports += _report("controller", link, pts, spec.controller[link - 1],
-                           "grid q2" if link == 2 else "grid theta1")
+                           "grid q2" if link == 2 else "grid theta1",
+                           tol=spec.dominant_tolerance)
     for group, position_only in (("observer_full", False), ("observer_position", True)):
         for link in (1, 2, 3):
             o = obs.link(link)

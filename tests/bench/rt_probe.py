@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 import sys
 
-from gimbal_rt.cycle.clock import HIST_BINS_US, RealtimeClock, TimingStats
+from gimbal_rt.cycle.clock import RealtimeClock
+from gimbal_rt.cycle.timing import HIST_BINS_US, TimingStats
 
 
 def probe(cycles: int, priority: int, cpu: int | None) -> dict[str, object]:

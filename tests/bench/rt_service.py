@@ -25,7 +25,7 @@ settings interleaved and repeated):
    --scenario SCENARIO``: the summary's real-time factor.
 
 Why windows in one run, not runs of their own: runs of their own differed in where their
-deadlines fell against the kernel's tick (gimbal_rt.cycle.clock "Phase": quiet runs had 0.1 to
+deadlines fell against the kernel's tick (gimbal_rt.cycle.phase: quiet runs had 0.1 to
 14 % late cycles before the clock chose its phase) and in the host's load, which drifts over
 minutes; windows of a few seconds in one run, rotated and pooled, share both, so what differs
 between the settings is the setting.

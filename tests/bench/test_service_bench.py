@@ -27,7 +27,7 @@ hardware, not when a shared VM schedules them). CPUs as installed (deploy/gimbal
 transport floor's pinger there too; the emulator, the flooder and the driver, which stand for
 other machines, on the others (rt_service.py ``CPUS``). Printed beside the status figures: the
 service's process CPU per cycle (/proc: the clock's spin and the bus wait included), the
-clock's phase hops (gimbal_rt.cycle.clock.PhaseGuard), and per window setting the drives'
+clock's phase hops (gimbal_rt.cycle.phase.PhaseGuard), and per window setting the drives'
 answer time (SYNC out to the last TPDO1 in, from the log's frames: what the stand-in took).
 The session (rt_service.py) runs once per module; each budget is its own test.
 """
@@ -95,7 +95,7 @@ def _timing(run: dict[str, Any]) -> dict[str, Any]:
 
 
 def p99_us(values: list[float]) -> float:
-    """The 99th percentile as the service's status gives it (gimbal_rt.cycle.clock): the upper
+    """The 99th percentile as the service's status gives it (gimbal_rt.cycle.timing): the upper
     edge of the 1 us bin holding the ceil(0.99 n)-th smallest value. Computed here, from the
     values, not by the code under test."""
     a = sorted(values)

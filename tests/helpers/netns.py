@@ -4,11 +4,14 @@ udp_multicast may be used: the loopback set-up, the skip markers, the runner."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -48,3 +51,39 @@ def run_driver_in_netns(driver: str, out: Path,
     r = run_in_netns(f"set -e; {LO_MULTICAST}; {sys.executable} {driver} {out}", timeout)
     log = out.parent / "processes.log"
     return r, log.read_text() if log.exists() else ""
+
+
+def driver_result(driver: str, out: Path, timeout: float = 120,
+                  keep: int = 4000) -> tuple[dict[str, Any], str]:
+    """:func:`run_driver_in_netns`, asserted to have ended well and written ``out``: the
+    driver's JSON result and a text to explain a failed assert (the result's head, the
+    processes' log's tail)."""
+    r, logs = run_driver_in_netns(driver, out, timeout=timeout)
+    assert r.returncode == 0 and out.exists(), r.stderr + logs[-keep:]
+    res: dict[str, Any] = json.loads(out.read_text())
+    return res, json.dumps(res, indent=1)[:keep] + "\n" + logs[-3000:]
+
+
+def relaxed_service_toml(gimbal_id: str, port: int, logs: Path, extra: str = "") -> str:
+    """The service config of the end-to-end tests on udp_multicast in a user namespace: no
+    SCHED_FIFO there on a shared 2-core VM, so the loop and the emulator stall for
+    milliseconds now and then; only the emulator's death may stop the gimbal (50 TPDO1
+    missing in a row), overruns are counted, never a stop, the drives' SYNC watchdog off.
+    ``extra``: more TOML, appended."""
+    return textwrap.dedent(f"""
+        id = "{gimbal_id}"
+        [bus]
+        interface = "udp_multicast"
+        [zenoh]
+        listen = ["tcp/127.0.0.1:{port}"]
+        [log]
+        directory = "{logs}"
+        [realtime]
+        priority = 80
+        cpu = "last"
+        [health]
+        missed_tpdo = 50
+        overruns = 0
+        [fieldbus]
+        sync_watchdog = false
+    """) + textwrap.dedent(extra)

@@ -1,0 +1,98 @@
+"""Benchmark: the FTC on the plant family (issue 21), busless and lockstep, Table 4.2 path.
+
+Plants: tests/bench/robust.py's set (the nominal model, ``GIMBAL_FTC_BENCH_N`` seeded family
+members, default 50, and the four corners). Per plant four runs, all with the default
+controller of scenarios/table-4-2.toml: healthy sensors without FTC (``table-4-2``) and with it
+(``table-4-2-ftc``), the Tables 5.2-5.5 faults without FTC (``table-4-2-faults-noftc``) and
+with it (``table-4-2-faults-ftc``). Prints median / p95 / max
+of each column and of the ratios.
+
+"Declared": an estimator episode opened (``FaultRls.episodes``, the FTC's own "a residual says
+this sensor changed", which is what lets an estimate move) or any estimate off (1, 0).
+
+Asserted on every plant: with healthy sensors nothing is declared and FTC <= 1.3 x no FTC.
+NOT asserted (the scheme does not meet them yet, docs/ftc.md "Plants that are not the
+model"): with the faults, FTC <= 2 x the fault-free run and no FTC >= 5 x FTC; they are
+printed, with how many plants meet them.
+
+Cost: four 50 s runs per plant; 5 plants took 7.5 min on the shared 2-CPU VM, so the default 55
+take over an hour (``GIMBAL_FTC_BENCH_N=0``: the nominal model and the corners only).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from robust import Plant, plants
+
+from gimbal_rt.sim.runner import SimRunner
+from gimbal_rt.sim.scenario import Scenario, load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+RUNS = ("table-4-2", "table-4-2-ftc", "table-4-2-faults-noftc", "table-4-2-faults-ftc")
+
+
+def _scenario(run: str, plant: Plant) -> Scenario:
+    """``run`` with the default controller: scenarios/table-4-2.toml (whatever its gains), the
+    FTC switched on for the "-ftc" runs, the faults of table-4-2-faults-ftc.toml for "faults"."""
+    sc = replace(load_scenario(ROOT / "scenarios" / "table-4-2.toml"), plant=plant.params,
+                 plant_path=None, name=run)
+    if "faults" in run:
+        faults = load_scenario(ROOT / "scenarios" / "table-4-2-faults-ftc.toml").faults
+        sc = replace(sc, faults=faults)
+    if run.endswith("-ftc"):
+        sc = replace(sc, mode="lpv-ftc", controller=replace(sc.controller, mode="lpv-ftc"))
+    return sc
+
+
+def _one(args: tuple[Plant, str]) -> tuple[str, str, float, int, float]:
+    """(plant, run, RMS deg, episodes, largest |estimate - (1, 0)|)."""
+    plant, run = args
+    sc = _scenario(run, plant)
+    runner = SimRunner(sc, record=False)
+    rms = float(runner.run().summary["pointing_error_deg"]["rms"])
+    ftc = getattr(runner.controller, "ftc", None)
+    if ftc is None:
+        return plant.name, run, rms, 0, 0.0
+    ep = sum(a.est_q.episodes + a.est_qd.episodes for a in ftc.axes)
+    dev = max(max(abs(a.gamma_q - 1.0), abs(a.offset_q), abs(a.gamma_qd - 1.0),
+                  abs(a.offset_qd)) for a in ftc.axes)
+    return plant.name, run, rms, ep, dev
+
+
+def _stats(name: str, x: list[float]) -> str:
+    a = np.asarray(x)
+    return (f"{name:28s} median {np.median(a):9.4f}  p95 {np.percentile(a, 95):9.4f}  "
+            f"max {np.max(a):9.4f}")
+
+
+def test_ftc_on_the_plant_family() -> None:
+    n = int(os.environ.get("GIMBAL_FTC_BENCH_N", "50"))
+    ps = plants(n)
+    jobs = [(p, r) for p in ps for r in RUNS]
+    with multiprocessing.get_context("spawn").Pool(len(os.sched_getaffinity(0))) as pool:
+        out = pool.map(_one, jobs, chunksize=1)
+    res = {(p, r): (rms, ep, dev) for p, r, rms, ep, dev in out}
+    names = [p.name for p in ps]
+    col = {r: [res[(p, r)][0] for p in names] for r in RUNS}
+    healthy_ratio = [res[(p, "table-4-2-ftc")][0] / res[(p, "table-4-2")][0] for p in names]
+    fault_ratio = [res[(p, "table-4-2-faults-ftc")][0] / res[(p, "table-4-2")][0] for p in names]
+    noftc_ratio = [res[(p, "table-4-2-faults-noftc")][0] / res[(p, "table-4-2-faults-ftc")][0]
+                   for p in names]
+    print(f"\nFTC on the plant family: {len(ps)} plants (nominal, {n} drawn, 4 corners), "
+          "pointing RMS (deg)")
+    for r in RUNS:
+        print(_stats(r, col[r]))
+    print(_stats("healthy FTC / no FTC", healthy_ratio))
+    print(_stats("faults FTC / fault-free", fault_ratio))
+    print(_stats("faults no FTC / FTC", noftc_ratio))
+    print(f"faults: FTC <= 2 x fault-free on {sum(x <= 2.0 for x in fault_ratio)} of "
+          f"{len(ps)}, no FTC >= 5 x FTC on {sum(x >= 5.0 for x in noftc_ratio)}")
+    for p, hr in zip(names, healthy_ratio, strict=True):
+        _, ep, dev = res[(p, "table-4-2-ftc")]
+        assert ep == 0 and dev == 0.0, (p, ep, dev)
+        assert hr <= 1.3, (p, hr)

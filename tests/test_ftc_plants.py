@@ -1,0 +1,123 @@
+"""The FTC on plants that are not its model (issue 21): the three fixed plants of the family
+(tests/data/plant-*.toml), busless, on the first 12 s of the Table 4.2 path.
+
+Healthy sensors: no fault is declared (no estimator episode opens, every estimate stays exactly
+(1, 0)) and the pointing is within 1.3x of the same run without FTC. The thesis' gate alone
+(kinematic_gate 0, loop on q_hat) declares faults on the same healthy sensors: that is what
+the kinematic gate is for (docs/ftc.md "Plants that are not the model").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gimbal_rt.ftc.pipeline import FtcPipeline
+from gimbal_rt.sim.runner import SimRunner
+from gimbal_rt.sim.scenario import Scenario, load_scenario, with_plant
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANTS = ("heavy", "light", "sticky")
+DURATION = 12.0  # s: the first leg of the path and the start of the second
+
+
+def _scenario(with_ftc: bool, plant: str, **ftc: Any) -> Scenario:
+    """Table 4.2 with the default controller (scenarios/table-4-2.toml, whatever its gains),
+    with or without the FTC in front of it."""
+    sc = with_plant(load_scenario(ROOT / "scenarios" / "table-4-2.toml"),
+                    ROOT / "tests" / "data" / f"plant-{plant}.toml")
+    sc = dataclasses.replace(sc, duration=DURATION)
+    if with_ftc:
+        ctrl = dataclasses.replace(sc.controller, mode="lpv-ftc",
+                                   ftc=dataclasses.replace(sc.controller.ftc, **ftc))
+        sc = dataclasses.replace(sc, mode="lpv-ftc", controller=ctrl)
+    return sc
+
+
+def _run(sc: Scenario) -> tuple[float, FtcPipeline | None]:
+    runner = SimRunner(sc, record=False)
+    rms = float(runner.run().summary["pointing_error_deg"]["rms"])
+    return rms, getattr(runner.controller, "ftc", None)
+
+
+def _declared(ftc: FtcPipeline) -> int:
+    """Episodes opened by the six estimators (the FTC's own "a fault is suspected")."""
+    return sum(a.est_q.episodes + a.est_qd.episodes for a in ftc.axes)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_healthy_sensors_no_fault_declared_and_no_cost(plant: str) -> None:
+    base, _ = _run(_scenario(False, plant))
+    rms, ftc = _run(_scenario(True, plant))
+    assert ftc is not None
+    assert _declared(ftc) == 0
+    for a in ftc.axes:
+        assert (a.gamma_q, a.offset_q, a.gamma_qd, a.offset_qd) == (1.0, 0.0, 1.0, 0.0)
+        # healthy sensors are kinematically consistent to quantisation and noise (~0.05
+        # mrad), an order below the 0.5 mrad gate, whatever the plant
+        assert abs(a.kin_residual) < 2.5e-4
+    # measured: equal (the loop is on the sensors while nothing is suspected)
+    assert rms <= 1.3 * base
+
+
+def test_thesis_gate_alone_declares_faults_on_healthy_sensors() -> None:
+    rms_new, _ = _run(_scenario(True, "heavy"))
+    rms, ftc = _run(_scenario(True, "heavy", kinematic_gate=0.0,
+                              loop_on_sensor=False))
+    assert ftc is not None
+    assert _declared(ftc) > 0
+    assert rms > 3.0 * rms_new
+
+
+def _at_rest(plant: str, observer: str, fault: bool) -> tuple[float, FtcPipeline | None]:
+    """Link 2 held at 0.5 rad; optionally the position sensor of link 2 gets +0.2 rad at 3 s.
+    Returns the largest deviation of the true q2 from 0.5 after 2 s (rad)."""
+    from gimbal_rt.sim.scenario import scenario_from_dict
+
+    d: dict[str, Any] = {"duration": 6.0, "seed": 4, "controller": {"mode": "lpv-ftc"},
+                         "ftc": {"observer": observer}, "initial": {"q": [0.3, 0.5, 0.2]},
+                         "setpoint": [{"at": 0.0, "q": [0.3, 0.5, 0.2]}]}
+    if fault:
+        d["fault"] = [{"axis": 2, "sensor": "position", "start": 3.0, "offset": 0.2}]
+    sc = with_plant(scenario_from_dict(d), ROOT / "tests" / "data" / f"plant-{plant}.toml")
+    runner = SimRunner(sc)
+    rec = runner.run().record
+    assert rec is not None
+    after = rec.t >= 2.0
+    return float(abs(rec.q[after, 1] - 0.5).max()), getattr(runner.controller, "ftc", None)
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_offset_at_rest_caught_with_the_disturbance_observer(plant: str) -> None:
+    """ftc.observer = "disturbance" (not the default, see docs/ftc.md): it learns the plant's
+    error while the sensors are trusted, so a jump of q2's sensor at rest is explained by an
+    offset and the camera does not move more than fault-free. Measured: the same deviation as
+    fault-free (the plant's own hold error, 0.09 to 3.1 mrad); the estimate explains the
+    reading to 0.4 mrad."""
+    clean, _ = _at_rest(plant, "disturbance", False)
+    dev, ftc = _at_rest(plant, "disturbance", True)
+    assert ftc is not None
+    assert dev <= 2.0 * clean + 1e-4
+    a2 = ftc.axes[1]
+    assert a2.gamma_q * 0.5 + a2.offset_q == pytest.approx(0.7, abs=1.5e-3)
+
+
+def test_offset_at_rest_lost_with_the_thesis_observer_on_a_heavy_plant() -> None:
+    """The thesis' observers carry the plant's error (their velocity row of L is ~0): on the
+    heavy plant the same jump is fitted against a wrong q_hat and the camera is driven away
+    (measured 0.96 rad)."""
+    dev, _ = _at_rest("heavy", "thesis", True)
+    assert dev > 0.1
+
+
+@pytest.mark.parametrize("field, value", [("observer", "kalman"), ("kinematic_gate", -1e-3),
+                                          ("kinematic_memory", 0.0), ("loop_on_sensor", 1),
+                                          ("observer_bandwidth", float("nan"))])
+def test_new_options_validated(field: str, value: object) -> None:
+    from gimbal_rt.ftc.pipeline import FtcConfig
+
+    with pytest.raises(ValueError, match=f"ftc.{field}"):
+        FtcConfig(**{field: value})  # type: ignore[arg-type]
