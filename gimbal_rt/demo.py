@@ -16,7 +16,8 @@ from typing import Any
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 MAIN = "table-4-2-faults-ftc.toml"
-COMPARE = ("table-4-2.toml", "table-4-2-faults-noftc.toml")
+# the same controller and gains as MAIN: fault-free (FTC on), and with the faults but no FTC
+COMPARE = ("table-4-2-ftc.toml", "table-4-2-faults-noftc.toml")
 
 
 def _run(scenario: Any) -> Any:

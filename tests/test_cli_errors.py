@@ -302,7 +302,7 @@ def test_demo_reads_every_scenario_before_the_first_run(
         tmp_path: Path, no_bus: list[dict[str, Any]], capsys: pytest.CaptureFixture[str]) -> None:
     folder = tmp_path / "scenarios"
     folder.mkdir()
-    for name in ("table-4-2-faults-ftc.toml", "table-4-2.toml"):
+    for name in ("table-4-2-faults-ftc.toml", "table-4-2-ftc.toml"):
         (folder / name).write_text((SCENARIOS / name).read_text())
     bad = folder / "table-4-2-faults-noftc.toml"  # the last one the demo runs
     bad.write_text((SCENARIOS / bad.name).read_text().replace("[[fault]]", "[[faults]]", 1))
