@@ -492,34 +492,16 @@ class Cia402Master:
             n = 1
         t = n * self._dt
         if ka >= 0:
-            a = self._accel[i]
-            if a:  # |dq| <= v t + a t^2 / 2 + margin, |qd| <= vlim (see _plausible)
-                bound = self._acc_v[i] * t + 0.5 * a * t * t + self._margin[i]
-                dq = q - self._acc_q[i]
-                vlim = self._vlim[i]
-                if dq > bound or dq < -bound or qd > vlim or qd < -vlim:
-                    self._reject(i, k, q, qd, pos)
-                    return
-            w = (q - self._acc_q[i]) / t
+            q0 = self._acc_q[i]
+            if self._accel[i] and not self._plausible(i, q, qd, q0, self._acc_v[i], n):
+                self._reject(i, k, q, qd, pos)
+                return
+            w = (q - q0) / t
         else:
             w = 0.0
-        # inline _set_acc_v (every TPDO1 comes through here)
-        v = qd if qd >= 0.0 else -qd
-        if w < 0.0:
-            w = -w
-        if w > v:
-            v = w
-        vlim = self._vlim[i]
-        self._acc_v[i] = v if v < vlim else vlim
-        self._cand_k[i] = -1
-        owed[i] -= 1
-        rx_n[i] = 0
-        self._acc_k[i] = k
-        self._acc_q[i] = q
-        self._pos_raw[i] = pos
-        self.q[i] = q
+        self._set_acc_v(i, qd, w)
         self.qd[i] = qd
-        self.fresh[i] = True
+        self._accept(i, k, q, pos)
 
     def _set_acc_v(self, i: int, qd: float, vq: float) -> None:
         """The speed the next TPDO1's bound assumes: the larger of the velocity reported and
@@ -556,13 +538,17 @@ class Cia402Master:
         q = self._cand_q[i]
         qd = self.qd[i] = self._cand_qd[i]
         self._set_acc_v(i, qd, self._cand_vq[i])  # along the new track, not across the jump
-        self._cand_k[i] = -1
         self._cand_n[i] = 0
+        self._accept(i, k, q, self._cand_pos[i])
+
+    def _accept(self, i: int, k: int, q: float, pos: int) -> None:
+        """Node ``i``'s position of SYNC ``k`` is used: the next TPDO1 is checked from it."""
+        self._cand_k[i] = -1
         self._owed[i] -= 1
         self._rx_n[i] = 0
         self._acc_k[i] = k
         self._acc_q[i] = q
-        self._pos_raw[i] = self._cand_pos[i]
+        self._pos_raw[i] = pos
         self.q[i] = q
         self.fresh[i] = True
 
