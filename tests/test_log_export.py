@@ -15,13 +15,12 @@ from typing import Any
 import can
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from gimbal_rt.cli import main
 from gimbal_rt.log.simlog import run_scenario_logged
 from gimbal_rt.sim.scenario import load_scenario
 
-from helpers.logs import short_scenario
+from helpers.logs import copy_log, short_scenario
 
 SCENARIO = short_scenario("export-test", 0.2, "lpv", setpoint=(0.0, (0.1, 0.0, 0.0)))
 
@@ -135,21 +134,7 @@ def test_asc_header_is_the_logs_start_in_utc(log: Path, tmp_path: Path) -> None:
 def _copy_metadata_changed(src: Path, dst: Path,
                            change: Callable[[dict[str, str]], dict[str, str]]) -> None:
     """dst = src with every metadata record through ``change``."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        w = Writer(g)
-        w.start()
-        sids = {sid: w.register_schema(x.name, x.encoding, x.data)
-                for sid, x in summary.schemas.items()}
-        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
-                for cid, c in summary.channels.items()}
-        for md in reader.iter_metadata():
-            w.add_metadata(md.name, change(dict(md.metadata)))
-        for _s, c, m in reader.iter_messages():
-            w.add_message(cids[c.id], m.log_time, m.data, m.publish_time)
-        w.finish()
+    copy_log(src, dst, metadata=change)
 
 
 def test_old_log_exports_monotonic_with_a_note(log: Path, tmp_path: Path,

@@ -33,10 +33,11 @@ def short_scenario(name: str, duration: float, mode: str, *, seed: int | None = 
 
 
 def copy_log(src: Path, dst: Path, edit: Callable[[str, bytes], bytes] | None = None,
-             extra: Sequence[tuple[str, int, bytes]] = ()) -> None:
+             extra: Sequence[tuple[str, int, bytes]] = (),
+             metadata: Callable[[dict[str, str]], dict[str, str]] | None = None) -> None:
     """dst = src message for message (schemas, channels and metadata kept), each message's data
-    through ``edit(topic, data)``, then the ``extra`` messages (topic, log time in ns, data;
-    published at their log time) appended."""
+    through ``edit(topic, data)``, each metadata record through ``metadata(record)``, then the
+    ``extra`` messages (topic, log time in ns, data; published at their log time) appended."""
     with open(src, "rb") as f, open(dst, "wb") as g:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -48,7 +49,8 @@ def copy_log(src: Path, dst: Path, edit: Callable[[str, bytes], bytes] | None = 
         cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id])
                 for cid, c in summary.channels.items()}
         for md in reader.iter_metadata():
-            w.add_metadata(md.name, md.metadata)
+            w.add_metadata(md.name, md.metadata if metadata is None
+                           else metadata(dict(md.metadata)))
         for _s, c, m in reader.iter_messages():
             data = m.data if edit is None else edit(c.topic, m.data)
             w.add_message(cids[c.id], m.log_time, data, m.publish_time)
