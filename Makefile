@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 
-.PHONY: demo test bench reliability lint derive clean chromium
+.PHONY: demo test bench soak reliability lint derive clean chromium
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ chromium:
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s tests/bench --benchmark-columns=min,median,mean,max,rounds
+
+# The soak (tests/bench/soak.py, as root; not part of bench): SOAK_S seconds, 1 hour by default.
+soak: $(STAMP)
+	$(BIN)/python tests/bench/soak.py
 
 # The fault campaign (tests/reliability/README.md): prints its table, writes out/reliability.
 reliability: $(STAMP)

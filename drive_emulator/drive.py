@@ -20,7 +20,10 @@ fire when the master, and with it the SYNCs, is gone).
 
 SYNC semantics (docs/design.md): the targets received since the previous SYNC take effect at the
 SYNC, the sensors are latched at the SYNC, the TPDOs go out right after, and the torque that
-:meth:`DriveNode.on_sync` returns is held over the period that follows.
+:meth:`DriveNode.on_sync` returns is held over the period that follows. The SYNC's counter
+(CiA 301, 1..0x1019; 0 for a SYNC without one) is latched with the sensors into 0x2051, which
+TPDO1 maps, so that the master can tell which SYNC a sample answers; 0x2052 is the velocity
+0x606C in the 24 bits TPDO1 has left for it.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ from protocol.pdo import (
     RPDO_MAP,
     TPDO_COMM,
     TPDO_MAP,
+    Codec,
     MappedObject,
     compile_codec,
 )
@@ -73,6 +77,8 @@ INJECTABLE_FAULTS = (Emcy.OVER_TEMPERATURE, Emcy.FOLLOWING_ERROR, Emcy.OVER_SPEE
 #: 0x1006 values accepted (us) besides 0: what real drives' SYNC units typically take.
 #: rad/s: the holding brake's lock (well under the 1 kHz SYNC rate, far above the cascade's)
 BRAKE_BANDWIDTH = 250.0
+#: 0x2052: the 24-bit velocity saturates here (units of 0x606C)
+VEL24_MAX = (1 << 23) - 1
 #: rad/s: the zero of the stop ramp's PI velocity loop (below the cascade's 100 rad/s bandwidth)
 RAMP_ZERO = 50.0
 CYCLE_RANGE_US = (250, 100_000)
@@ -132,7 +138,7 @@ class _Pdo:
         self.cob_id = 0
         self.valid = False
         self.tt = 0
-        self.codec = struct.Struct("<")
+        self.codec: Codec = struct.Struct("<")
         self.slots: tuple[int, ...] = ()
         self.getter: Callable[[list[Value]], tuple[Value, ...]] = lambda v: ()
         self.dlc = 0
@@ -179,6 +185,7 @@ class DriveNode:
         self.S_EMCY = s(0x1014)
         self.S_HBC = s(0x1016, 1)
         self.S_HB = s(0x1017)
+        self.S_SYNC_OVF = s(0x1019)
         self.S_ERRCODE = s(0x603F)
         self.S_CW = s(0x6040)
         self.S_SW = s(0x6041)
@@ -199,6 +206,8 @@ class DriveNode:
         self.S_SYNC = s(0x2030)
         self.S_SWD = s(0x2031)
         self.S_TRUE_Q = s(0x2041)
+        self.S_SAMPLE_SYNC = s(0x2051)
+        self.S_VEL24 = s(0x2052)
         self.S_OUTPUTS = s(0x60FE, 1)
         self.S_BRAKE_T, self.S_BRAKE_DELAY = s(0x2050, 1), s(0x2050, 2)
         self.sdo = SdoServer(store)
@@ -254,6 +263,7 @@ class DriveNode:
         h[0x1014] = self._hook_emcy_cob
         h[0x1016] = self._hook_consumer
         h[0x1017] = self._hook_heartbeat
+        h[0x1019] = self._hook_sync_overflow
         for pdo in (*self.rpdos, *self.tpdos):
             h[self._comm_base(pdo)] = self._make_comm_hook(pdo)
             h[self._map_base(pdo)] = self._make_map_hook(pdo)
@@ -403,6 +413,13 @@ class DriveNode:
         if self.sm.powered and value != round(self.host.period * 1e6):
             raise SdoAbort(Abort.STORE_STATE, "cycle period changes only with the power off")
         self.host.set_period(value * 1e-6)
+
+    def _hook_sync_overflow(self, sub: int, value: Value) -> None:
+        # CiA 301: 1 is reserved; the counter's length changes only while no cycle is set
+        if value == 1:
+            raise SdoAbort(Abort.VALUE_INVALID, "synchronous counter overflow value 0 or 2..240")
+        if int(self.v[self.S_CYCLE]) != 0:
+            raise SdoAbort(Abort.STORE_STATE, "0x1019 changes only while 0x1006 is 0")
 
     def period_changed(self) -> None:
         """The host's period changed: the cascade's dt and the PDO timers in SYNCs follow."""
@@ -652,8 +669,9 @@ class DriveNode:
         self._ramp_i = integ
         return u
 
-    def on_sync(self, pcount: int, q: float, qd: float) -> float:
+    def on_sync(self, pcount: int, q: float, qd: float, counter: int = 0) -> float:
         """One SYNC: targets take effect, sensors (this axis' readings) latched, TPDOs out.
+        ``counter``: the SYNC's counter byte (0: none), latched into 0x2051.
 
         Returns the torque (N m) held until the next SYNC.
         """
@@ -724,7 +742,9 @@ class DriveNode:
             else:
                 tau = self._brake(qd, int(v[self.S_QST]) * rated / 1e6)
         v[self.S_POS] = _wrap32(pcount)
-        v[self.S_VEL] = self.scaling.velocity_from_si(qd)
+        vel = v[self.S_VEL] = self.scaling.velocity_from_si(qd)
+        v[self.S_VEL24] = VEL24_MAX if vel > VEL24_MAX else -VEL24_MAX if vel < -VEL24_MAX else vel
+        v[self.S_SAMPLE_SYNC] = counter
         v[self.S_TQA] = self.scaling.torque_from_si(tau)
         v[self.S_SYNC] = k & 0xFFFFFFFF
         motor = tau

@@ -289,7 +289,7 @@ class DriveEmulator:
 
     def _on_sync(self, data: bytes | bytearray) -> None:
         if len(data) > 1:
-            # No 0x1019 here: a SYNC carries at most a counter byte; longer is not a SYNC
+            # a SYNC carries at most its counter byte (CiA 301, 0x1019); longer is not a SYNC
             for node in self._order:
                 node._emcy(Emcy.SYNC_LENGTH, int(node.v[node.S_ERRREG]) | ErrorRegister.GENERIC
                            | ErrorRegister.COMMUNICATION)
@@ -301,10 +301,12 @@ class DriveEmulator:
         sensors.sample(s[:3], s[3:], plant.k)
         pc, qm, qdm = sensors.position_counts, sensors.q_meas, sensors.qd_meas
         tau = self._tau
+        # the counter whatever 0x1019 says (0: a SYNC without one): the master judges it
+        counter = data[0] if data else 0
         for node in self._order:
             i = node.axis - 1
             node.v[node.S_TRUE_Q] = s[i]  # 0x2041, the simulation's truth (TPDO3 if mapped)
-            tau[i] = node.on_sync(pc[i], qm[i], qdm[i])
+            tau[i] = node.on_sync(pc[i], qm[i], qdm[i], counter)
         plant.step(tau)
         self.sim_time += self.period
 

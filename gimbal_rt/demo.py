@@ -20,16 +20,17 @@ MAIN = "table-4-2-faults-ftc.toml"
 COMPARE = ("table-4-2-ftc.toml", "table-4-2-faults-noftc.toml")
 
 
-def _run(scenario: Any) -> Any:
+def _run(scenario: Any, params: Any, gains: Any) -> Any:
     from gimbal_rt.sim.runner import run_scenario
 
-    return run_scenario(scenario, bus="embedded")
+    return run_scenario(scenario, bus="embedded", params=params, gains=gains)
 
 
 def run(args: argparse.Namespace) -> int:
     from gimbal_rt.cliutil import check_writable
-    from gimbal_rt.model import openloop
+    from gimbal_rt.model import default_params, openloop
     from gimbal_rt.sim.plots import plot_run
+    from gimbal_rt.sim.runner import scenario_gains
     from gimbal_rt.sim.scenario import load_scenario
     from gimbal_rt.sim.summary import json_default
 
@@ -37,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
     scenarios = Path(args.scenarios)
     # Every input is read before the first run starts: a bad file fails now, not minutes in.
     loaded = {name: load_scenario(scenarios / name) for name in (MAIN, *COMPARE)}
+    params = default_params()  # the controller's model, decided once for every run
+    gains = {name: scenario_gains(sc, params) for name, sc in loaded.items()}
     out.mkdir(parents=True, exist_ok=True)
     check_writable(out / "summary.json", "--out")
     print(f"running {MAIN} on the embedded fieldbus (3 emulated CiA-402 drives, virtual bus)")
@@ -44,14 +47,15 @@ def run(args: argparse.Namespace) -> int:
     from gimbal_rt.log.simlog import run_scenario_logged
 
     log = out / (Path(MAIN).stem + ".mcap")  # every cycle and bus frame, MCAP (gimbal_rt.log)
-    main = run_scenario_logged(loaded[MAIN], bus=True, out=log)
+    main = run_scenario_logged(loaded[MAIN], bus=True, out=log, params=params,
+                               gains=gains[MAIN])
     (out / "summary.json").write_text(json.dumps(main.summary, indent=2,
                                                  default=json_default) + "\n")
     page = write_report(log, out / "report")
     files = plot_run(main.record, main.summary, out)
     rows = [(MAIN, main.summary)]
     for name in COMPARE:
-        rows.append((name, _run(loaded[name]).summary))
+        rows.append((name, _run(loaded[name], params, gains[name]).summary))
     result = openloop.study(20.0)
     openloop.write_report(result, out / "openloop")
     print()

@@ -85,8 +85,10 @@ def bus_load(frames: Iterable[FrameRate], bitrate: int) -> BusLoad:
 
 
 def pdo_frame_rates(layouts: Sequence[PdoLayout], nodes: int, cycle_s: float,
-                    heartbeat_ms: int = 0) -> list[FrameRate]:
+                    heartbeat_ms: int = 0, sync_dlc: int = 1) -> list[FrameRate]:
     """Frame streams of one SYNC producer and ``nodes`` drives using ``layouts`` each.
+    ``sync_dlc``: 1 for a SYNC with its CiA-301 counter (0x1019 > 0, as the master sends
+    it), 0 without.
 
     Synchronous PDOs go every n-th SYNC (acyclic type 0 counted as every SYNC). Event-driven
     TPDOs (evaluated at SYNC by this drive) are counted at their highest rate, once per inhibit
@@ -96,7 +98,7 @@ def pdo_frame_rates(layouts: Sequence[PdoLayout], nodes: int, cycle_s: float,
     if cycle_s <= 0:
         raise ValueError(f"cycle must be > 0, got {cycle_s}")
     f_sync = 1.0 / cycle_s
-    rows = [FrameRate("SYNC", 0, f_sync)]
+    rows = [FrameRate("SYNC", sync_dlc, f_sync)]
     for lay in layouts:
         if not lay.valid:
             continue

@@ -12,7 +12,8 @@ import struct
 from dataclasses import dataclass
 
 __all__ = [
-    "BOOLEAN", "INTEGER8", "INTEGER16", "INTEGER32", "UNSIGNED8", "UNSIGNED16", "UNSIGNED32",
+    "BOOLEAN", "INTEGER8", "INTEGER16", "INTEGER24", "INTEGER32", "UNSIGNED8", "UNSIGNED16",
+    "UNSIGNED32",
     "REAL32", "VISIBLE_STRING", "OCTET_STRING", "DOMAIN", "REAL64", "INTEGER64", "UNSIGNED64",
     "DataType", "DATA_TYPES", "data_type", "Value",
 ]
@@ -20,6 +21,7 @@ __all__ = [
 BOOLEAN = 0x0001
 INTEGER8 = 0x0002
 INTEGER16 = 0x0003
+INTEGER24 = 0x0010
 INTEGER32 = 0x0004
 UNSIGNED8 = 0x0005
 UNSIGNED16 = 0x0006
@@ -41,7 +43,7 @@ class DataType:
 
     code: int
     name: str
-    fmt: str  # struct format character, "" for variable-length types
+    fmt: str  # struct format character, "" for variable-length types ("3s": 24 bits)
     size: int
     lo: float  # numeric range (inclusive); nan for non-numeric types
     hi: float
@@ -76,6 +78,8 @@ class DataType:
         if not self.lo <= iv <= self.hi:
             raise ValueError(f"{iv} is outside the range of {self.name} "
                              f"[{self.lo:.0f}, {self.hi:.0f}]")
+        if self.size == 3:  # struct has no 24-bit integer
+            return iv.to_bytes(3, "little", signed=self.lo < 0)
         return struct.pack("<" + self.fmt, iv)
 
     def decode(self, data: bytes | bytearray) -> Value:
@@ -86,6 +90,8 @@ class DataType:
             return bytes(data)
         if len(data) != self.size:
             raise ValueError(f"{self.name} takes {self.size} bytes, got {len(data)}")
+        if self.size == 3:
+            return int.from_bytes(data, "little", signed=self.lo < 0)
         value: int | float = struct.unpack("<" + self.fmt, data)[0]
         return value
 
@@ -103,6 +109,7 @@ DATA_TYPES: dict[int, DataType] = {
         _int(BOOLEAN, "BOOLEAN", "B", 1, False),
         _int(INTEGER8, "INTEGER8", "b", 1, True),
         _int(INTEGER16, "INTEGER16", "h", 2, True),
+        _int(INTEGER24, "INTEGER24", "3s", 3, True),
         _int(INTEGER32, "INTEGER32", "i", 4, True),
         _int(UNSIGNED8, "UNSIGNED8", "B", 1, False),
         _int(UNSIGNED16, "UNSIGNED16", "H", 2, False),

@@ -2,22 +2,27 @@
 
 Owns: the 32-bit mapping entry (index, sub-index, bit length), a PDO's communication and
 mapping parameters as a frozen :class:`PdoLayout`, the default set of the EDS (docs/design.md ids:
-RPDO1 controlword + target torque, TPDO1 position + velocity actual on every SYNC, TPDO2
-statusword + torque actual on change with an event timer), and the precompiled ``struct``
+RPDO1 controlword + target torque, TPDO1 position + velocity actual (24 bit) + the counter of
+the SYNC answered on every SYNC, TPDO2 statusword + torque actual on change with an event
+timer), and the precompiled ``struct``
 codec of a mapping. Byte-aligned mappings of whole objects only (no bit fields, no dummy
-entries): that is all this drive accepts, and it keeps every codec a single ``struct`` call.
+entries): that is all this drive accepts, and it keeps every codec a single ``struct`` call,
+plus an int conversion per 24-bit object (struct has none; TPDO1's velocity is one).
 """
 
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from protocol.cia301 import COB_INVALID, SYNC_TYPES_MAX
 from protocol.eds import Dictionary
 
 __all__ = [
-    "MappedObject", "PdoLayout", "compile_codec", "layout_from_dictionary", "default_layouts",
+    "MappedObject", "PdoLayout", "Codec", "Codec24", "compile_codec", "layout_from_dictionary",
+    "default_layouts",
     "RPDO_COMM", "RPDO_MAP", "TPDO_COMM", "TPDO_MAP", "MAX_PDO_BITS",
 ]
 
@@ -69,15 +74,64 @@ class PdoLayout:
         return self.transmission_type if 1 <= self.transmission_type <= SYNC_TYPES_MAX else 0
 
 
-def compile_codec(objects: tuple[MappedObject, ...], dictionary: Dictionary) -> struct.Struct:
-    """The little-endian ``struct`` that packs and unpacks a mapping in one call.
+class Codec24:
+    """A mapping with 24-bit integers: one ``struct`` (``3s`` for each of them) and the int
+    conversions of those fields; the interface of ``struct.Struct`` that PDOs use."""
+
+    __slots__ = ("_st", "_i24", "size", "format")
+
+    def __init__(self, fmt: str, fields24: Sequence[tuple[int, bool]]) -> None:
+        self._st = struct.Struct(fmt)
+        self._i24 = tuple(fields24)  # (field index, signed)
+        self.size = self._st.size
+        self.format = fmt
+
+    def unpack_from(self, buffer: bytes | bytearray | memoryview, offset: int = 0
+                    ) -> tuple[Any, ...]:
+        v = list(self._st.unpack_from(buffer, offset))
+        for i, signed in self._i24:
+            v[i] = int.from_bytes(v[i], "little", signed=signed)
+        return tuple(v)
+
+    def unpack(self, buffer: bytes | bytearray) -> tuple[Any, ...]:
+        if len(buffer) != self.size:
+            raise struct.error(f"unpack requires a buffer of {self.size} bytes")
+        return self.unpack_from(buffer)
+
+    def _wire(self, values: tuple[object, ...]) -> list[object]:
+        v = list(values)
+        for i, signed in self._i24:
+            x = v[i]
+            if not isinstance(x, int):
+                raise struct.error(f"field {i}: a 24-bit integer needs an int, got {x!r}")
+            try:
+                v[i] = x.to_bytes(3, "little", signed=signed)
+            except OverflowError:
+                raise struct.error(f"field {i}: {x} does not fit in 24 bits") from None
+        return v
+
+    def pack(self, *values: object) -> bytes:
+        return self._st.pack(*self._wire(values))
+
+    def pack_into(self, buffer: bytearray | memoryview, offset: int, *values: object) -> None:
+        self._st.pack_into(buffer, offset, *self._wire(values))
+
+
+#: What :func:`compile_codec` returns: a plain ``struct`` unless a 24-bit object is mapped.
+Codec = struct.Struct | Codec24
+
+
+def compile_codec(objects: tuple[MappedObject, ...], dictionary: Dictionary) -> Codec:
+    """The little-endian ``struct`` that packs and unpacks a mapping in one call (a
+    :class:`Codec24` when a 24-bit integer is mapped).
 
     Raises ValueError naming the entry if an object is absent, not mappable, not whole-sized,
     or the mapping exceeds 64 bits.
     """
     fmt = "<"
     total = 0
-    for obj in objects:
+    fields24: list[tuple[int, bool]] = []
+    for n, obj in enumerate(objects):
         try:
             entry = dictionary.entry(obj.index, obj.subindex)
         except KeyError:
@@ -90,9 +144,11 @@ def compile_codec(objects: tuple[MappedObject, ...], dictionary: Dictionary) -> 
                              f"mapped as {obj.bits}")
         fmt += entry.dtype.fmt
         total += obj.bits
+        if entry.dtype.size == 3:
+            fields24.append((n, entry.dtype.lo < 0))
     if total > MAX_PDO_BITS:
         raise ValueError(f"mapping is {total} bits, a PDO holds {MAX_PDO_BITS}")
-    return struct.Struct(fmt)
+    return Codec24(fmt, fields24) if fields24 else struct.Struct(fmt)
 
 
 def layout_from_dictionary(dictionary: Dictionary, receive: bool, number: int) -> PdoLayout:

@@ -104,7 +104,7 @@ def test_a_spoofed_boot_up_is_counted_reported_and_the_hold_goes_on() -> None:
     spoof = virtual_bus("sp-boot")
     ev = EventList()
     try:
-        c = Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[ev])
+        c = Cycle(spec_from_scenario(sc, GAINS, default_params()), hw, sinks=[ev])
         c.run(WARM)
         assert c.state is State.HOLDING
         ref = _truth(hw)
@@ -119,7 +119,8 @@ def test_a_spoofed_boot_up_is_counted_reported_and_the_hold_goes_on() -> None:
         assert spoofs == [("spoofed_boot", 2, 1, 1)]
         assert c.status()["bus"] == {"nodes": [1, 2, 3], "implausible": [0, 0, 0],
                                      "duplicate": [0, 0, 0], "spoofed_boot": [0, 1, 0],
-                                     "heartbeat": [0, 0, 0], "foreign_sync": 0}
+                                     "heartbeat": [0, 0, 0], "unsent_counter": [0, 0, 0],
+                                     "foreign_sync": 0, "stale": [0, 0, 0]}
         assert hw.emulator.nodes[2].nmt == NmtState.OPERATIONAL
     finally:
         hw.close()
@@ -135,7 +136,7 @@ def test_a_boot_up_taken_for_a_restart_is_recovered_by_fault_reset() -> None:
     spoof = virtual_bus("sp-restart")
     ev = EventList()
     try:
-        c = Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[ev])
+        c = Cycle(spec_from_scenario(sc, GAINS, default_params()), hw, sinks=[ev])
         c.run(WARM)
         hw.master.sdo_write(2, 0x1800, 1, 0x80000182)
         spoof.send(_frame(0x702, b"\x00"))
@@ -175,7 +176,7 @@ def test_a_reconfiguration_that_fails_is_an_error_in_the_answer() -> None:
     hw = embedded_hardware(sc, default_params(), channel="sp-fail")
     spoof = virtual_bus("sp-fail")
     try:
-        c = Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[])
+        c = Cycle(spec_from_scenario(sc, GAINS, default_params()), hw, sinks=[])
         c.run(WARM)
         node = hw.emulator.nodes[2]
         hw.master.sdo_write(2, 0x1800, 1, 0x80000182)  # silent: the boot-up is a restart
@@ -241,7 +242,7 @@ def test_spoofed_tpdo1s_are_not_used_the_hold_and_the_ftc_are_undisturbed() -> N
     hw, relay = _relayed("sp-tpdo", sc)
     ev = EventList()
     try:
-        c = Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[ev])
+        c = Cycle(spec_from_scenario(sc, GAINS, default_params()), hw, sinks=[ev])
         c.run(WARM)
         assert c.state is State.HOLDING
         relay.offset = round(0.5 / hw.master.scaling[1].rad_per_count)
@@ -279,7 +280,7 @@ def test_lost_tpdo1s_are_no_spoof_and_a_spoof_after_them_is_still_not_used() -> 
     sc = _scenario(ftc=False)
     hw, relay = _relayed("sp-lost", sc)
     try:
-        c = Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[])
+        c = Cycle(spec_from_scenario(sc, GAINS, default_params()), hw, sinks=[])
         c.run(WARM)
         relay.offset = round(0.5 / hw.master.scaling[1].rad_per_count)
         ref = _truth(hw)
@@ -335,11 +336,12 @@ def test_a_foreign_sync_is_counted_and_the_own_echo_is_not() -> None:
         assert master.foreign_sync == 3
         report = master.bus_report()
         assert ("foreign_sync", None, 3, 3) in report
-        # each foreign SYNC made the drives answer twice in one interval (and their physics
-        # step twice): every extra answer counted, a duplicate or a jump, and not used
-        assert all(d + j >= 3 for d, j in zip(master.duplicate, master.implausible,
-                                               strict=True)), (master.duplicate,
-                                                               master.implausible)
+        # each foreign SYNC (no counter) made the drives answer twice in one interval (and
+        # their physics step twice): every extra answer counted, its counter one this master
+        # never sent (0), a duplicate or a jump, and not used
+        assert master.unsent_counter == [3, 3, 3]
+        assert all(d + j + u >= 3 for d, j, u in zip(master.duplicate, master.implausible,
+                                                     master.unsent_counter, strict=True))
         assert master.bus_report() == []  # said once
     finally:
         bus.shutdown()

@@ -12,6 +12,7 @@ import pytest
 
 from gimbal_rt.control.controller import ControllerConfig, GimbalController
 from gimbal_rt.control.ipd import IpdConfig, LpvIpd
+from gimbal_rt.model import default_params
 from gimbal_rt.sim.runner import SimRunner
 from gimbal_rt.sim.scenario import scenario_from_dict
 from gimbal_rt.synthesis.gains import Gains, default_gains
@@ -19,7 +20,7 @@ from gimbal_rt.synthesis.gains import Gains, default_gains
 
 @pytest.fixture(scope="module")
 def gains() -> Gains:
-    return default_gains()
+    return default_gains(default_params())
 
 
 def test_law_is_k_times_augmented_state_with_reference_only_in_integral(gains: Gains) -> None:
@@ -116,14 +117,14 @@ def test_step_is_deterministic_to_the_bit(gains: Gains) -> None:
     seq = rng.normal(size=(3000, 9)) * 0.3
     outs = []
     for _ in range(2):
-        c = GimbalController(gains, ControllerConfig(mode="lpv-ftc"))
+        c = GimbalController(gains, ControllerConfig(mode="lpv-ftc"), params=default_params())
         c.reset((0.0, 0.0, 0.0))
         outs.append(np.array([c.step(r[0:3], r[3:6], r[6:9]).copy() for r in seq]))
     assert np.array_equal(outs[0], outs[1])
 
 
 def test_step_does_not_allocate(gains: Gains) -> None:
-    c = GimbalController(gains, ControllerConfig(mode="lpv-ftc"))
+    c = GimbalController(gains, ControllerConfig(mode="lpv-ftc"), params=default_params())
     c.reset((0.1, 0.2, 0.3))
     q, v, r = [0.1, 0.2, 0.3], [0.0, 0.0, 0.0], [0.5, -0.5, 0.5]
     for _ in range(2000):

@@ -36,6 +36,7 @@ from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from gimbal_rt.cycle import Cycle, RecordSink, State, Ticket
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
 from gimbal_rt.fieldbus.master import Cia402Master, MasterConfig
+from gimbal_rt.model import default_params
 from gimbal_rt.model.dynamics import gravity_torque
 from gimbal_rt.planner.config import DEFAULT_MAX_ACCELERATION
 from gimbal_rt.service.config import load_config
@@ -85,7 +86,8 @@ def _lockstep_cycle(channel: str) -> tuple[Cycle, RecordSink, Cia402Master, Driv
     master.start(enable=False)
     rec = RecordSink(cycles=6000)
     hw = FieldbusHardware(master, truth=lambda: emu.latched)
-    cycle = Cycle(build_spec(cfg, default_gains()), hw, sinks=[rec])
+    model = default_params()
+    cycle = Cycle(build_spec(cfg, default_gains(model), model), hw, sinks=[rec])
     return cycle, rec, master, emu
 
 

@@ -45,6 +45,8 @@ from gimbal_rt.sim.scenario import DT, scenario_from_dict
 from gimbal_rt.sim.summary import Metrics, MetricsSink
 from gimbal_rt.synthesis.gains import default_gains
 
+from helpers.pointing import angle_deg, optical_axis_world
+
 GAINS = default_gains(default_params())
 GOAL = {"target": [1.0, 1.0, 0.5], "tilt": 0.0, "arrive": 0.4}
 
@@ -59,7 +61,7 @@ def _old_loop(sc: Any) -> np.ndarray:
     plus sines, with their derivatives when feeding forward); controller; row; write(tau)."""
     params = default_params()
     hw = ModelHardware(sc, params)
-    ctrl = GimbalController(GAINS, sc.controller)
+    ctrl = GimbalController(GAINS, sc.controller, params=params)
     ctrl.reset(sc.q0, sc.qd0, hold=not sc.feedforward)
     ff = FeedForward(params) if sc.feedforward else None
     planner = (Planner(PlannerConfig.from_mapping({"dt": DT, **sc.planner}), sc.q0)
@@ -172,7 +174,8 @@ class _Bench(ModelHardware):
 
 def _cycle(sc: Any, hw: Any, **kw: Any) -> tuple[Cycle, EventList, RecordSink]:
     ev, rec = EventList(), RecordSink(cycles=sc.cycles)
-    return Cycle(spec_from_scenario(sc, GAINS), hw, sinks=[ev, rec], **kw), ev, rec
+    spec = spec_from_scenario(sc, GAINS, default_params())
+    return Cycle(spec, hw, sinks=[ev, rec], **kw), ev, rec
 
 
 def test_truth_is_nan_where_the_hardware_is_not_simulated() -> None:
@@ -181,8 +184,13 @@ def test_truth_is_nan_where_the_hardware_is_not_simulated() -> None:
     c.run(sc.cycles)
     r = rec.record
     assert np.all(np.isnan(r.q)) and np.all(np.isnan(r.qd)) and np.all(np.isfinite(r.tau))
+    # the pointing error at arrival from the sensors then (a real gimbal's only pose),
+    # checked against this file's own kinematics (helpers.pointing, from the thesis' tables)
     reached = [e for e in ev.events if e.kind == "goal_reached"]
-    assert len(reached) == 1 and reached[0].data["error_deg"] is None
+    assert len(reached) == 1 and reached[0].data["from"] == "sensors"
+    q = [float(x) for x in r.q_meas[reached[0].k]]
+    want = angle_deg(optical_axis_world(q), tuple(GOAL["target"]))  # type: ignore[arg-type]
+    assert abs(reached[0].data["error_deg"] - want) < 1e-9, (reached[0].data, want)
 
 
 # ---------------------------------------------------------------------------- inbox, tickets
@@ -327,22 +335,36 @@ def test_stop_decelerates_to_rest_then_holds_and_overruns_in_a_row_are_a_cause()
     assert c.timing.misses == 0  # lockstep: no deadlines
 
 
-def test_deadline_misses_in_a_row_stop_the_gimbal() -> None:
-    """A 10 us period, which no cycle in Python meets: every cycle misses; the third miss in
-    a row is a cause like a drive fault."""
+def test_late_cycles_that_run_are_counted_never_a_stop() -> None:
+    """A 10 us period, which no cycle in Python meets: every cycle ends late, but each one
+    ran and sent its torque; with no stall (re-anchoring off) that is counted, not a cause."""
     sc = _sc(duration=1.0, goal=[{"at": 0.0, **GOAL}])
     hw = _Bench(sc)
-    spec = dataclasses.replace(spec_from_scenario(sc, GAINS), overrun_limit=3)
-    ev = EventList()
-    # no stall re-anchoring here (a loaded machine stalls a 10 us clock): misses only
+    spec = dataclasses.replace(spec_from_scenario(sc, GAINS, default_params()), overrun_limit=3)
     c = Cycle(spec, hw, RealtimeClock(1e-5, lock_memory=False, warn=lambda m: None,
-                                      stall_periods=10**9), [ev])
+                                      stall_periods=10**9), [EventList()])
     c.run(10)
+    assert c.state.running and hw.quick_stops == 0
+    assert c.timing.misses == 10 and c.timing.overruns == 10 and c.timing.skipped_in_a_row == 0
+
+
+def test_cycles_skipped_in_a_row_stop_the_gimbal() -> None:
+    """The same 10 us period with stalls re-anchored after 2 periods: each cycle skips those
+    it overran; once 30 skipped cycles add up with no cycle on time between them (the late
+    ones that ran do not end the run), the loop quick-stops, naming the count."""
+    sc = _sc(duration=1.0, goal=[{"at": 0.0, **GOAL}])
+    hw = _Bench(sc)
+    spec = dataclasses.replace(spec_from_scenario(sc, GAINS, default_params()), overrun_limit=30)
+    ev = EventList()
+    c = Cycle(spec, hw, RealtimeClock(1e-5, lock_memory=False, warn=lambda m: None,
+                                      stall_periods=2), [ev])
+    c.run(200)
     assert c.state is State.FAULT and hw.quick_stops == 1
-    assert c.cause == "loop: 3 deadline misses in a row"
+    n = int(c.cause.split("loop: stalled, ")[1].split()[0])
+    assert n >= 30 and "cycles missed in a row" in c.cause, c.cause
     timing = [e for e in ev.events if e.kind == "timing"]
-    assert len(timing) == 1 and timing[0].k == 2 and timing[0].data["overruns"] == 3
-    assert c.timing.misses == 10
+    skipped = sum(e.data["skipped"] for e in timing)
+    assert skipped >= 30 and c.timing.skipped >= 30, (skipped, c.timing.skipped)
 
 
 class _Booting(_Bench):
@@ -440,7 +462,7 @@ def test_a_stall_is_counted_once_and_the_deadlines_reanchored(limit: int | None)
     back to back. With an overrun limit the stall is a cause (the loop stalled)."""
     sc = _sc(duration=2.0, goal=[{"at": 0.0, **GOAL}])
     hw = _Stalling(sc, at=10, stall_s=0.06)
-    spec = dataclasses.replace(spec_from_scenario(sc, GAINS), overrun_limit=limit)
+    spec = dataclasses.replace(spec_from_scenario(sc, GAINS, default_params()), overrun_limit=limit)
     ev = EventList()
     clock = RealtimeClock(2e-3, lock_memory=False, warn=lambda m: None)
     hw.clock = clock
@@ -566,7 +588,7 @@ def test_metrics_sink_gives_the_same_summary_inline_background_or_from_the_recor
     rec = CycleRecord(sc.cycles)
     sinks = [MetricsSink(Metrics(sc), background=b) for b in (False, True)]
     sinks.append(MetricsSink(Metrics(sc), record=rec))
-    c = Cycle(spec_from_scenario(sc, GAINS), ModelHardware(sc, default_params()),
+    c = Cycle(spec_from_scenario(sc, GAINS, default_params()), ModelHardware(sc, default_params()),
               sinks=[*sinks, RecordSink(rec)])
     c.run(sc.cycles)
     out = []
@@ -822,7 +844,8 @@ def test_sinks_idle_is_called_once_per_cycle_after_the_row() -> None:
             pass
 
     sc = _sc(duration=0.01, goal=[{"at": 0.0, **GOAL}])
-    c = Cycle(spec_from_scenario(sc, GAINS), _Bench(sc), LockstepClock(), [_Idle()])
+    spec = spec_from_scenario(sc, GAINS, default_params())
+    c = Cycle(spec, _Bench(sc), LockstepClock(), [_Idle()])
     c.run(10)
     assert calls.count("row") == calls.count("idle") == 10
     rows = [i for i, x in enumerate(calls) if x == "row"]

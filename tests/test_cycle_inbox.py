@@ -38,7 +38,7 @@ def _cycle(inbox: GoalInbox, duration: float = 4.0) -> tuple[Cycle, EventList]:
     sc = scenario_from_dict({"duration": duration, "seed": 5,
                              "goal": [{"at": 0.0, **GOAL, "id": "scenario"}]})
     ev = EventList()
-    c = Cycle(spec_from_scenario(sc, GAINS), ModelHardware(sc, default_params()),
+    c = Cycle(spec_from_scenario(sc, GAINS, default_params()), ModelHardware(sc, default_params()),
               sinks=[ev], inbox=inbox)
     return c, ev
 

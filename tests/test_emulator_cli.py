@@ -27,7 +27,7 @@ def test_runs_and_prints_the_bus_load() -> None:
     r = _run(["-i", "virtual", "-c", "cli-test", "--duration", "0.3"])
     assert r.returncode == 0, r.stderr
     assert "nodes 1 2 3 on virtual 'cli-test'" in r.stdout
-    assert "61.7 % nominal,  74.5 % worst case" in r.stdout
+    assert "62.5 % nominal,  75.5 % worst case" in r.stdout  # SYNC with its counter byte
     assert "0 internal errors" in r.stdout
 
 

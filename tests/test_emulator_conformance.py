@@ -70,7 +70,7 @@ def test_basenode402_configures_enables_faults_and_resets(
         node.pdo.read(from_od=True)  # the master maps from its EDS ...
         node.pdo.save()  # ... by SDO, in pre-operational
         node.setup_402_state_machine(read_pdos=True)  # and reads it back
-        assert [v.index for v in node.tpdo[1]] == [0x6064, 0x606C]
+        assert [v.index for v in node.tpdo[1]] == [0x6064, 0x2052, 0x2051]
         assert [v.index for v in node.rpdo[1]] == [0x6040, 0x6071]
         node.rpdo[1]["Controlword"].raw = 0
         node.rpdo[1]["Target torque"].raw = 0

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import struct
-
 from test_emulator_support import Rig, frames
 
 from drive_emulator.emulator import EmulatorConfig
@@ -38,9 +36,13 @@ def test_constant_torque_by_rpdo_matches_the_model_bit_for_bit() -> None:
             ref.step(tau)
             assert rig.emu.plant.state == ref.state, n  # same floats, not just close
             for axis in (1, 2, 3):
-                (pos, vel), = [struct.unpack("<ii", f) for f in frames(out, 0x180 + axis)]
+                # TPDO1: position INT32, velocity INT24, the SYNC's counter (none here: 0)
+                (f,) = frames(out, 0x180 + axis)
+                pos = int.from_bytes(f[0:4], "little", signed=True)
+                vel = int.from_bytes(f[4:7], "little", signed=True)
                 assert pos == sensors.position_counts[axis - 1]
                 assert vel == SCALING.velocity_from_si(sensors.qd_meas[axis - 1])
+                assert f[7] == 0
         moved = [abs(a - b) for a, b in zip(ref.state[:3], q0, strict=True)]
         assert min(moved) > 0.01  # the torques did move all three axes
 

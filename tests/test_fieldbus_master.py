@@ -38,9 +38,10 @@ def _lockstep(channel: str, cfg: EmulatorConfig | None = None,
 def test_start_up_reads_scaling_maps_pdos_and_enables() -> None:
     master, emu, printed = _lockstep("fb-start")
     load = master.start()
-    assert load.cyclic_nominal == pytest.approx(0.617)
-    assert load.cyclic_worst == pytest.approx(0.745)
-    assert "61.7 % nominal" in printed[0]
+    # SYNC 55 bits (its counter byte) + 3 RPDO1 79 + 3 TPDO1 111 per ms (CAN frame lengths)
+    assert load.cyclic_nominal == pytest.approx(0.625)
+    assert load.cyclic_worst == pytest.approx(0.755)
+    assert "62.5 % nominal" in printed[0]
     for n in (1, 2, 3):
         assert master.state(n) is State.OPERATION_ENABLED
         assert emu.nodes[n].state is State.OPERATION_ENABLED

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
+from gimbal_rt.ftc.estimators import FaultPinv, FaultRls, KinematicFault
 
 LAM = 0.9  # thesis: lambda = 0.9 at 100 Hz
 T0 = 1.0 / (1.0 - LAM)
@@ -194,3 +194,28 @@ def test_ftc_config_refuses_bad_coast_and_healthy_settings() -> None:
         FtcConfig(healthy_position=-1e-3)
     with pytest.raises(ValueError, match="coast_gravity"):
         FtcConfig(coast_gravity=1)  # type: ignore[arg-type]
+
+
+def test_kinematic_estimator_finds_gain_ratio_and_velocity_offset() -> None:
+    """KinematicFault on a synthetic axis: q = 0.3 + 0.2 sin(2 t), sensors y_q = 0.7 q (a gain
+    fault) and y_qd = qd + 0.2 (an offset) from the onset on. Kinematics alone determines
+    rho = gamma_q / gamma_qd = 0.7 and f_qd = 0.2 (the injected fault), and with the default
+    hypothesis (velocity gain unchanged, no dynamics learnt) the position pair too."""
+    dt = 1e-3
+    est = KinematicFault(dt)
+    q_prev = 0.3
+    for k in range(1, 3001):
+        t = k * dt
+        q = 0.3 + 0.2 * math.sin(2.0 * t)
+        qd = (q - q_prev) / dt  # a count difference over the cycle, as the drives measure
+        q_prev = q
+        faulty = k >= 1000
+        yq = 0.7 * q if faulty else q
+        yv = qd + 0.2 if faulty else qd
+        vq = (yq - est.fq) / est.gq
+        est.step(yq, yv, 0.0, 0.0, vq, 1.0 if k == 1000 else 0.0, k == 1000)
+    assert est.episodes == 1 and est.fallbacks == 0
+    assert est.rho == pytest.approx(0.7, abs=2e-3)
+    assert est.fv == pytest.approx(0.2, abs=2e-3)
+    assert (est.gq, est.gv) == (pytest.approx(0.7, abs=2e-3), 1.0)
+    assert est.fq == pytest.approx(0.0, abs=1e-3)

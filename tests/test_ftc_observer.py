@@ -8,7 +8,7 @@ import scipy.linalg
 from scipy.integrate import solve_ivp
 
 from gimbal_rt.ftc.observer import FullObserver, PositionObserver, discretize_observer
-from gimbal_rt.model import control_model
+from gimbal_rt.model import control_model, default_params
 from gimbal_rt.synthesis.gains import Gains, default_gains
 
 DT = 1e-3
@@ -16,7 +16,7 @@ DT = 1e-3
 
 @pytest.fixture(scope="module")
 def gains() -> Gains:
-    return default_gains()
+    return default_gains(default_params())
 
 
 def test_discretisation_is_exact_for_held_torque_and_linear_inputs() -> None:

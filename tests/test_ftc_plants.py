@@ -115,9 +115,58 @@ def test_offset_at_rest_lost_with_the_thesis_observer_on_a_heavy_plant() -> None
 
 @pytest.mark.parametrize("field, value", [("observer", "kalman"), ("kinematic_gate", -1e-3),
                                           ("kinematic_memory", 0.0), ("loop_on_sensor", 1),
-                                          ("observer_bandwidth", float("nan"))])
+                                          ("observer_bandwidth", float("nan")),
+                                          ("estimator", "kalman"), ("guard", -1.0),
+                                          ("kinematic_persist", 0),
+                                          ("kinematic_settle", -0.1)])
 def test_new_options_validated(field: str, value: object) -> None:
     from gimbal_rt.ftc.pipeline import FtcConfig
 
     with pytest.raises(ValueError, match=f"ftc.{field}"):
         FtcConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def _faults_scenario(with_ftc: bool, plant: str | None, shipped: bool = False) -> Scenario:
+    """The first DURATION s of table-4-2-faults-ftc.toml's faults (the first interval starts at
+    10 s on both axes) with the default controller, or with the shipped gains of
+    table-4-2-faults-ftc.toml itself (``shipped``); ``plant`` None: the model itself."""
+    name = "table-4-2-faults-ftc.toml" if shipped else "table-4-2.toml"
+    sc = load_scenario(ROOT / "scenarios" / name)
+    if plant is not None:
+        sc = with_plant(sc, ROOT / "tests" / "data" / f"plant-{plant}.toml")
+    faults = load_scenario(ROOT / "scenarios" / "table-4-2-faults-ftc.toml").faults
+    mode = "lpv-ftc" if with_ftc else "lpv"
+    return dataclasses.replace(sc, duration=DURATION, faults=faults, mode=mode,
+                               controller=dataclasses.replace(sc.controller, mode=mode))
+
+
+# Measured, pointing RMS (deg) over the first 12 s, FTC / no FTC (equal to the bit: the guard
+# hands both faulted axes their raw sensors at the first evidence).
+FAULTS_12S = {"heavy": 9.09, "light": 9.14, "sticky": 9.10}
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+def test_faults_on_a_plant_off_the_model_never_worse_than_no_ftc(plant: str) -> None:
+    """The run-away guard (FtcConfig.guard): on these plants the observers are 44 to 340 mrad
+    off their healthy sensors before the first fault (the model's error), so at the first
+    fault evidence the two faulted axes fall back to their raw sensors instead of fitting the
+    fault against that q_hat (which made the FTC 1.04 to 3.3x worse than no FTC)."""
+    base, _ = _run(_faults_scenario(False, plant))
+    rms, ftc = _run(_faults_scenario(True, plant))
+    assert ftc is not None
+    assert [a.fallbacks for a in ftc.axes] == [1, 1, 0]
+    assert min(a.model_error for a in ftc.axes[:2]) > ftc.config.guard
+    assert rms <= base * (1.0 + 1e-9)
+    assert rms <= 2.0 * FAULTS_12S[plant]
+
+
+def test_guard_does_not_act_on_the_model_itself() -> None:
+    """On the model itself the observers stay within ~1.3 mrad of the healthy sensors (a
+    quarter of the 5 mrad guard), so the thesis' scheme runs as before: no fallback and the
+    faults are compensated (the pointing far below no FTC)."""
+    base, _ = _run(_faults_scenario(False, None, shipped=True))
+    rms, ftc = _run(_faults_scenario(True, None, shipped=True))
+    assert ftc is not None
+    assert ftc.fallbacks == 0
+    assert max(a.model_error for a in ftc.axes) < 0.5 * ftc.config.guard
+    assert rms < 0.1 * base

@@ -25,12 +25,16 @@ suite's must be within max(2 x quiet, quiet + 20 ms), quiet being the larger of 
 windows' stalls. The 20 ms floor is this shared 2-CPU VM's noise without SCHED_FIFO inside
 ``unshare -rn`` (quiet windows alone showed single stalls of 5 to 50 ms while other test
 runs loaded the machine); parsing on the cycle's thread had stalled it 40 ms for the 1 MB
-array and 242 ms for 10 MB.
+array and 242 ms for 10 MB. The sender runs at nice 19 once the service is up: deployed, the
+cycle is SCHED_FIFO and a local attacker cannot take its CPU; in the namespace, without
+real-time privileges, the sender's own CPU (3,000 puts in 0.3 s on two CPUs) would otherwise
+be measured as the service's stall.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -132,6 +136,11 @@ def driver(out: Path) -> None:
         step("ready", ok=svc.wait_line("ready:", 30))
         if not res["ready"]["ok"]:
             return
+        # the attacker below the service, as SCHED_FIFO puts it where it is deployed: the
+        # stall measured is the service's own cost of the input, not this VM's 2 CPUs shared
+        # with the sender (threads made from here on, zenoh's included, inherit it)
+        os.nice(19)
+        import zenoh  # late, as helpers.net does: the driver runs in the namespace's child
         session = zenoh_client(port)
         events: list[bytes] = []
         sub = session.declare_subscriber(f"{p}/events",
@@ -179,7 +188,9 @@ def driver(out: Path) -> None:
         for a in arrays:
             session.put(f"{p}/goal", a)
         session.put(f"{p}/goal", big_id)
-        session.put(f"{p}/goal", over)
+        # blocking: behind 26 MB of fragments the sender's queue is full, and a dropping put
+        # (zenoh's default) may be lost before it leaves: its refusal is asserted below
+        session.put(f"{p}/goal", over, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.2)
         mark("deep id, 1/5/10 MB, 10 MB id, 100 KB")
         for i, g in enumerate(queued_goals):

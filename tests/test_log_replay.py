@@ -96,12 +96,12 @@ def test_replay_of_a_position_mode_log_compares_the_targets(
 
 def test_replay_stops_before_a_quick_stop_of_the_loops_own_timing(
         logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A quick stop for deadline misses is a wall-clock event: replay verifies the cycles
+    """A quick stop for a stalled loop is a wall-clock event: replay verifies the cycles
     before it and says where and why it stopped (a log edited to hold one, at cycle 600)."""
     from gimbal_rt.log.channels import encode_event
 
     src, dst = logs["busless"], tmp_path / "stopped.mcap"
-    cause = "loop: 3 deadline misses in a row"
+    cause = "loop: stalled, 30 cycles missed in a row (the last stall 31.0 ms)"
     copy_log(src, dst, extra=[("/gimbal/events", 600_000_000,
                                encode_event(600, 0.6, "quick_stop", {"cause": cause}))])
     assert main(["replay", str(dst), "--verify"]) == 0, capsys.readouterr().err

@@ -111,8 +111,10 @@ class _Run:
     monotonic time it was read."""
 
     def __init__(self, work: Path, zport: int, prefix: list[str] | None = None,
-                 fill: bool = False) -> None:
-        argv = [sys.executable, __file__, "child", str(work), str(zport)] + (
+                 fill: bool = False, script: str = __file__) -> None:
+        """``script``: the file whose ``child`` mode runs the service (tests/
+        test_helper_watch.py has one with its own hooks)."""
+        argv = [sys.executable, script, "child", str(work), str(zport)] + (
             ["fill"] if fill else [])
         if prefix is not None:  # a shell command's start: the child's command line ends it
             argv = [*prefix[:-1], f"{prefix[-1]} {' '.join(argv)}"]

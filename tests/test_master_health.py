@@ -241,5 +241,5 @@ def test_csp_the_drives_cascade_closes_the_loop() -> None:
         assert abs(s[i] - target[i]) <= 0.02 * abs(step) + 2e-4, (i, s[i])
     # the bus load table counts RPDO2 (6 bytes) instead of RPDO1 (4 bytes): 3 x 16 bits more
     assert master.load is not None
-    assert master.load.cyclic_nominal == pytest.approx(0.617 + 3 * 16 * 1000 / 1e6, abs=1e-3)
+    assert master.load.cyclic_nominal == pytest.approx(0.625 + 3 * 16 * 1000 / 1e6, abs=1e-3)
     assert not math.isnan(hw.tau_actual[1])

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from gimbal_rt.model import Plant, forward_dynamics
+from gimbal_rt.model import Plant, default_params, forward_dynamics
 from gimbal_rt.planner import (
     DEFAULT_MAX_ACCELERATION,
     DEFAULT_MAX_VELOCITY,
@@ -59,13 +59,13 @@ def test_from_mapping_rejects_unknown_keys_and_accepts_toml_lists() -> None:
 def test_feedforward_inverts_the_model() -> None:
     """forward_dynamics(q, qd, tau_ff(q, qd, qdd)) == qdd (Eq 2.4-2.5)."""
     rng = np.random.default_rng(3)
-    ff = FeedForward()
+    ff = FeedForward(default_params())
     out = np.zeros(3)
     for _ in range(50):
         q, qd, qdd = rng.uniform(-3, 3, 3), rng.uniform(-2, 2, 3), rng.uniform(-5, 5, 3)
         ff.compute(q, qd, qdd, out)
         np.testing.assert_allclose(forward_dynamics(q, qd, out), qdd, rtol=1e-9, atol=1e-9)
-        np.testing.assert_array_equal(feedforward_torque(q, qd, qdd), out)
+        np.testing.assert_array_equal(feedforward_torque(q, qd, qdd, default_params()), out)
 
 
 def test_feedforward_alone_makes_the_plant_follow_the_reference() -> None:
@@ -74,7 +74,7 @@ def test_feedforward_alone_makes_the_plant_follow_the_reference() -> None:
     p = Planner(cfg, [0.0, 0.0, 0.0])
     p.submit({"target": [1.0, 1.0, -0.5], "tilt": 0.3, "arrive": 2.0}, 0)
     plant = Plant(dt=cfg.dt)
-    ff = FeedForward()
+    ff = FeedForward(default_params())
     q, qd, qdd, tau = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
     worst = 0.0
     for k in range(2000):

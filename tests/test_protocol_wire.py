@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 
 import pytest
 
@@ -20,7 +21,8 @@ def test_default_pdo_set_is_designs() -> None:
     assert (r1.cob_id, r1.valid, r1.transmission_type) == (0x202, True, 1)
     assert [(o.index, o.bits) for o in r1.objects] == [(0x6040, 16), (0x6071, 16)]
     assert (t1.cob_id, t1.transmission_type, t1.dlc) == (0x182, 1, 8)
-    assert [o.index for o in t1.objects] == [0x6064, 0x606C]
+    # position, velocity in 24 bits (0x606C's units) and the SYNC counter of the sample
+    assert [(o.index, o.bits) for o in t1.objects] == [(0x6064, 32), (0x2052, 24), (0x2051, 8)]
     assert (t2.cob_id, t2.transmission_type) == (0x282, 255)
     assert [o.index for o in t2.objects] == [0x6041, 0x6077]
     assert t2.event_timer > 0 and t2.inhibit_time > 0
@@ -42,6 +44,24 @@ def test_codec_round_trip_and_refusals() -> None:
     with pytest.raises(ValueError, match="PDO holds 64"):
         compile_codec((MappedObject(0x6064, 0, 32),) * 3, d)
     assert MappedObject.from_value(0x60710010) == MappedObject(0x6071, 0, 16)
+
+
+def test_a_24_bit_integer_packs_as_cia_301_says() -> None:
+    """INTEGER24 (CiA 301 7.1.4.5): three bytes, little-endian, two's complement; the bytes
+    here written out by hand."""
+    d = load_dictionary(1)
+    st = compile_codec((MappedObject(0x6064, 0, 32), MappedObject(0x2052, 0, 24),
+                        MappedObject(0x2051, 0, 8)), d)
+    assert st.size == 8
+    wire = bytes.fromhex("78563412" "feffff" "f0")  # 0x12345678, -2, 240
+    assert st.pack(0x12345678, -2, 240) == wire
+    assert st.unpack(wire) == (0x12345678, -2, 240)
+    buf = bytearray(8)
+    st.pack_into(buf, 0, -1, 0x7FFFFF, 1)
+    assert bytes(buf) == bytes.fromhex("ffffffff" "ffff7f" "01")
+    assert st.unpack_from(bytes.fromhex("00000000" "000080" "00")) == (0, -0x800000, 0)
+    with pytest.raises(struct.error, match="24 bits"):
+        st.pack(0, 1 << 23, 0)
 
 
 def test_scaling_from_the_dictionary() -> None:
@@ -104,15 +124,15 @@ def test_frame_bits_agree_with_stuffing_real_frames() -> None:
         assert seen > frame_bits(dlc)  # stuffing does happen
 
 
-def test_default_set_at_1khz_is_62_nominal_75_worst() -> None:
+def test_default_set_at_1khz_is_62_5_nominal_75_5_worst() -> None:
     layouts = default_layouts(load_dictionary(1))
     load = bus_load(pdo_frame_rates(layouts, nodes=3, cycle_s=1e-3, heartbeat_ms=100), 1_000_000)
-    # SYNC 47 + 3 RPDO1 (4 B) 79 + 3 TPDO1 (8 B) 111 = 617 bit per ms
-    assert load.cyclic_nominal == pytest.approx(0.617)
-    # worst case: 55 + 3 * 95 + 3 * 135 = 745 bit per ms
-    assert load.cyclic_worst == pytest.approx(0.745)
+    # SYNC with its counter (1 B) 55 + 3 RPDO1 (4 B) 79 + 3 TPDO1 (8 B) 111 = 625 bit per ms
+    assert load.cyclic_nominal == pytest.approx(0.625)
+    # worst case: 65 + 3 * 95 + 3 * 135 = 755 bit per ms
+    assert load.cyclic_worst == pytest.approx(0.755)
     # TPDO2 at most every inhibit time (10 ms) on three nodes, heartbeats at 10 Hz
-    assert load.worst == pytest.approx(0.745 + 3 * 95 / 10_000 + 3 * 65 / 100_000)
+    assert load.worst == pytest.approx(0.755 + 3 * 95 / 10_000 + 3 * 65 / 100_000)
     assert load.nominal < load.worst < 1.0
 
 

@@ -59,7 +59,7 @@ def test_shipped_robust_gains_are_the_shipped_spec_and_hold_on_the_box() -> None
     """The gains file's spec is robust-spec.toml's; at every corner of the spec's box the
     continuous closed loop [q, qd, xi] (Eq 3.13-3.14, computed here from the gains and the
     model's numbers) has every pole left of -alpha."""
-    g = load_gains(DATA / "robust-gains.toml")
+    g = load_gains(DATA / "robust-gains.toml", default_params())
     spec = load_spec(DATA / "robust-spec.toml")
     assert spec_to_dict(g.spec) == spec_to_dict(spec)
     cm = control_model(default_params())

@@ -35,7 +35,10 @@ def test_shipped_file_is_the_defaults_but_for_the_log_folder_and_the_cycles_cpu(
     assert builtin.id == "g1" and builtin.key_prefix == "gimbal/g1"
     assert builtin.zenoh.listen == ("tcp/127.0.0.1:7447",) and not builtin.zenoh.scouting
     assert builtin.state_hz == 50.0 and builtin.state_every == 20
-    assert builtin.health.missed_tpdo == 3 and builtin.health.overruns == 3
+    # docs/design.md "Health limits": 20 ms at 1 kHz, the drives' SYNC watchdog beyond it
+    assert builtin.health.missed_tpdo == 20 and builtin.health.overruns == 20
+    assert builtin.health.startup_grace_s == 0.5
+    assert builtin.fieldbus.sync_watchdog and builtin.fieldbus.sync_watchdog_periods == 50.0
     assert builtin.controller.feedforward and builtin.controller.mode == "lpv-ftc"
 
 
@@ -106,6 +109,8 @@ def test_values_and_relative_paths(tmp_path: Path) -> None:
     ("[health]\nmissed_tpdo = 0", "health.missed_tpdo: expected 1..1000"),
     ("[health]\noverruns = -1", "health.overruns: expected 0..1000"),
     ("[health]\noverruns = 2.5", "health.overruns: expected an integer"),
+    ("[health]\nstartup_grace_s = -1", "health.startup_grace_s: expected 0..5"),
+    ("[fieldbus]\nsync_watchdog_periods = 0", "fieldbus.sync_watchdog_periods: expected 0.1..100"),
     ("[controller]\nmode = 'drive-pid'", "controller.mode: expected one of lpv, lpv-ftc"),
     ("[controller]\ngains = 'missing.toml'", "controller.gains:"),
     ("[controller]\nfeed_forward = true", "controller.feed_forward: unknown key"),

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import collections
 import json
-import math
 import os
 import re
 import signal
@@ -39,6 +38,7 @@ from helpers.netns import (
     needs_unshare,
     relaxed_service_toml,
 )
+from helpers.pointing import angle_deg, optical_axis_world
 from helpers.procs import Proc
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,35 +46,6 @@ TARGET = (1.0, 1.0, 0.5)  # m, world frame (Table 4.1)
 ARRIVE = 1.5  # s
 
 
-# ------------------------------------------------------------------ independent kinematics
-def _dh(theta: float, alpha: float) -> list[list[float]]:
-    """Rotation block of the DH transform (thesis Eq 2.1), written out here."""
-    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
-    return [[ct, -st * ca, st * sa], [st, ct * ca, -ct * sa], [0.0, sa, ca]]
-
-
-def _mul(a: list[list[float]], b: list[list[float]]) -> list[list[float]]:
-    return [[sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
-
-
-def optical_axis_world(q: list[float]) -> list[float]:
-    """z3 in the world frame: Table 2.1 (theta offsets pi/2, -pi/2, 0; alpha pi/2, -pi/2, 0)
-    chained (Eq 2.2), then the world base of Table 4.1 (theta pi/2, alpha pi)."""
-    r = _dh(math.pi / 2, math.pi)
-    for qi, off, alpha in zip(q, (math.pi / 2, -math.pi / 2, 0.0),
-                              (math.pi / 2, -math.pi / 2, 0.0), strict=True):
-        r = _mul(r, _dh(qi + off, alpha))
-    return [r[0][2], r[1][2], r[2][2]]
-
-
-def angle_deg(a: list[float], b: tuple[float, ...]) -> float:
-    dot = sum(x * y for x, y in zip(a, b, strict=True))
-    na = math.sqrt(sum(x * x for x in a))
-    nb = math.sqrt(sum(x * x for x in b))
-    return math.degrees(math.acos(max(-1.0, min(1.0, dot / (na * nb)))))
-
-
-# ------------------------------------------------------------------ the driver (in the netns)
 def _until(pred: Any, timeout: float, step: float = 0.02) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -267,8 +238,8 @@ def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
     # drives gone: quick stop within 100 ms of cycle time after they fell silent
     k = res["killed"]
     assert k["got"] and k["quick_stop"] is not None, why
-    assert re.fullmatch(r"node [123]: 50 TPDO1 missing in a row", k["quick_stop"]["cause"]), why
-    # cycles are 1 ms: 50 (the configured limit) measured, the issue's 100 ms the bound
+    assert re.fullmatch(r"node [123]: 80 TPDO1 missing in a row", k["quick_stop"]["cause"]), why
+    # cycles are 1 ms: 80 (the configured limit) measured, the issue's 100 ms the bound
     assert 0 < k["quick_stop"]["k"] - k["k_silent"] <= 100, why
     st = k["status"]
     assert st is not None and st["ok"] is True and st["state"] == "fault", why

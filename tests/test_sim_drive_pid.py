@@ -19,6 +19,7 @@ from gimbal_rt.model import default_params
 from gimbal_rt.sim.hardware import ModelHardware
 from gimbal_rt.sim.runner import SimRunner, run_scenario, sim_hardware, spec_from_scenario
 from gimbal_rt.sim.scenario import load_scenario
+from gimbal_rt.synthesis.gains import default_gains
 from protocol.cia402 import Mode
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -67,9 +68,11 @@ def test_busless_drive_pid_is_the_drives_cascade_to_the_bit() -> None:
 
 def test_drive_pid_needs_position_mode_hardware_and_only_it() -> None:
     sc = dataclasses.replace(load_scenario(PID), duration=0.1)
-    spec = spec_from_scenario(sc)
+    model = default_params()
+    spec = spec_from_scenario(sc, default_gains(model), model)
     with pytest.raises(ValueError, match="position mode"):
         Cycle(spec, ModelHardware(sc, default_params()))
     lpv = load_scenario(SCENARIOS / "table-4-2.toml")
     with pytest.raises(ValueError, match="position mode"):
-        Cycle(spec_from_scenario(lpv), ModelHardware(lpv, default_params(), position_mode=True))
+        Cycle(spec_from_scenario(lpv, default_gains(model), model),
+              ModelHardware(lpv, model, position_mode=True))

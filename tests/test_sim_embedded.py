@@ -56,7 +56,7 @@ def test_cli_over_a_named_virtual_channel(capsys: pytest.CaptureFixture[str]) ->
                  "gimbal-test-cli"])
     out = capsys.readouterr().out
     assert code == 0
-    assert "61.7" in out  # the master's start-up bus-load table (SYNC-driven share, %)
+    assert "62.5" in out  # the master's start-up bus-load table (SYNC-driven share, %)
     assert '"bus": "fieldbus"' in out
 
 

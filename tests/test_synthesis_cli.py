@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from gimbal_rt.model import default_params
 from gimbal_rt.synthesis.cli import register
 from gimbal_rt.synthesis.gains import load_gains
 
@@ -27,7 +28,7 @@ def test_synth_writes_a_loadable_gains_file_and_prints_the_table(
     for word in ("Controllers", "Observers", "slowest", "neg.theta_max", "pos.theta_min",
                  "observer_position", "gravity-input", f"wrote {out}"):
         assert word in text
-    g = load_gains(out)
+    g = load_gains(out, default_params())
     assert g.controller.k1.shape == (3,)
 
 

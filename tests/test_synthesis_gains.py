@@ -42,7 +42,7 @@ def _all_gains(g: Gains) -> list[np.ndarray]:
 
 
 def test_shipped_file_equals_a_fresh_synthesis(fresh: Gains) -> None:
-    shipped = load_gains(SHIPPED)
+    shipped = load_gains(SHIPPED, default_params())
     assert shipped.params_hash == default_params().hash == fresh.params_hash
     assert shipped.spec == fresh.spec == default_spec()
     for a, b in zip(_all_gains(shipped), _all_gains(fresh), strict=True):
@@ -55,7 +55,7 @@ def test_shipped_file_equals_a_fresh_synthesis(fresh: Gains) -> None:
 
 
 def test_default_gains_uses_the_shipped_file_for_the_shipped_params() -> None:
-    g = default_gains()
+    g = default_gains(default_params())
     assert g.params_hash == default_params().hash
     assert g.controller.k2(0.5).shape == (3,)  # theta2 bound from the model
 
@@ -63,7 +63,7 @@ def test_default_gains_uses_the_shipped_file_for_the_shipped_params() -> None:
 def test_round_trip_is_exact(fresh: Gains, tmp_path: Path) -> None:
     path = tmp_path / "g.toml"
     save_gains(fresh, path)
-    back = load_gains(path)
+    back = load_gains(path, default_params())
     for a, b in zip(_all_gains(back), _all_gains(fresh), strict=True):
         assert np.array_equal(a, b)
     assert back.spec == fresh.spec and back.params_hash == fresh.params_hash
@@ -115,16 +115,16 @@ def _to_toml(data: dict) -> str:
 def test_malformed_file_names_the_key(tmp_path: Path, edit: object, key: str) -> None:
     path = _write_modified(tmp_path, edit)
     with pytest.raises(GainsError, match=key.replace(".", r"\.")):
-        load_gains(path)
+        load_gains(path, default_params())
 
 
 def test_unreadable_or_invalid_toml(tmp_path: Path) -> None:
     with pytest.raises(GainsError, match="cannot read"):
-        load_gains(tmp_path / "missing.toml")
+        load_gains(tmp_path / "missing.toml", default_params())
     bad = tmp_path / "bad.toml"
     bad.write_text("k1 = [1, 2\n")
     with pytest.raises(GainsError, match="not valid TOML"):
-        load_gains(bad)
+        load_gains(bad, default_params())
 
 
 def test_scheduling_function(fresh: Gains) -> None:

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from gimbal_rt.control.ipd import IpdConfig, LpvIpd
 from gimbal_rt.ftc.pipeline import FtcConfig, FtcPipeline
+from gimbal_rt.model.params import GimbalParams
 from gimbal_rt.synthesis.gains import Gains
 
 __all__ = ["GimbalController", "ControllerConfig", "CONTROLLER_MODES"]
@@ -60,7 +61,8 @@ class GimbalController:
     and, with FTC, ``ftc`` (q_hat, qd_hat and the six (gamma, offset) estimates per axis).
     """
 
-    def __init__(self, gains: Gains, config: ControllerConfig | None = None) -> None:
+    def __init__(self, gains: Gains, config: ControllerConfig | None = None, *,
+                 params: GimbalParams) -> None:
         from gimbal_rt.model import control_model
 
         self.gains = gains
@@ -68,11 +70,11 @@ class GimbalController:
         self.ipd = LpvIpd(gains.controller, c.ipd)
         self.tau: NDArray[np.float64] = self.ipd.tau
         self.delay = int(gains.spec.delay_cycles if c.delay_cycles is None else c.delay_cycles)
-        cm = control_model()
+        cm = control_model(params)  # the controller's model: the hold torque and the FTC's
         self._g2c, self._g2s = cm.gravity_cos, cm.gravity_sin
         self.ftc: FtcPipeline | None = None
         if c.mode == "lpv-ftc":
-            self.ftc = FtcPipeline(gains.observer, c.ftc, cm.gravity_accel2)
+            self.ftc = FtcPipeline(gains.observer, c.ftc, params=params)
         self._open = c.ftc_open_loop
         self._hist = [0.0] * (3 * (self.delay + 1))
         self._ptr = 0

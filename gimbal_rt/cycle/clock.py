@@ -16,12 +16,19 @@ What each mechanism of a RealtimeClock buys:
   then spin on time.monotonic_ns: a sleep's own wake-up latency is larger than the spin's;
 - SCHED_FIFO at ``priority``: ordinary load cannot take the CPU from the cycle;
 - affinity to ``cpu``: the cycle on the CPU kept for it (gimbal_rt.cycle.cpu);
-- mlockall: no page fault on the cycle's path;
+- mlockall, on fault (``MCL_ONFAULT``): a page the cycle has touched once (its first
+  cycles) is never paged out, so it never faults again (a path first taken later faults
+  once), and the pages the process never touches (most of numpy's and scipy's libraries)
+  are not read in and locked;
 - the PM QoS CPU wake-up latency held at ``cpu_dma_latency_us`` (``/dev/cpu_dma_latency``, 0 in
   the service, as cyclictest holds it while it measures): a CPU left to enter an idle state is
   slow to wake for the cycle's timer or the drives' answer;
-- the garbage collector frozen and disabled: no collection pause on the cycle's path, which
-  needs none;
+- the garbage collector frozen at start (what start-up made is never scanned again), its
+  automatic collections off, and the young generations collected in the cycle's slack
+  instead (:meth:`RealtimeClock.wait`, before it sleeps, when the next wake-up is at least
+  ``GC_SLACK_NS`` away and ``GC_YOUNG`` new objects are pending; CPython's own thresholds
+  otherwise): no collection pause across a deadline, and garbage that a reference cycle
+  holds (a helper thread's, an exception's) is still freed rather than locked for good;
 - the interpreter's switch interval cut to ``switch_interval`` (default 0.2 ms instead of
   CPython's 5 ms): a helper thread holding the GIL when the cycle wakes keeps it for up to one
   interval, so the interval bounds that delay;
@@ -68,9 +75,20 @@ SWITCH_INTERVAL = 2e-4
 #: The PM QoS CPU wake-up latency request (Documentation/power/pm_qos_interface.rst).
 PM_QOS_PATH = "/dev/cpu_dma_latency"
 
+#: Young objects pending (``gc.get_count()[0]``) that start a collection in the slack: CPython's
+#: own generation-0 threshold; a gen-0 collection of that many costs tens of us here.
+GC_YOUNG = 700
+#: CPython's thresholds of the older generations (collections of the one below, pending).
+GC_OLDER = 10
+#: A collection starts only this long (ns) or more before the clock's wake-up.
+GC_SLACK_NS = 400_000
+#: Pending young objects that start one whatever the slack: a loop with no slack for
+#: seconds still has its garbage freed (a miss then, rather than memory locked for good).
+GC_FORCE = 50_000
+
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
 class Clock(Protocol):
@@ -208,6 +226,11 @@ class RealtimeClock:
             self._sleep_abs = fn
         self._ts_ref = ctypes.byref(self._ts)
         self._restore: list[Callable[[], None]] = []
+        #: Collections the slack ran, per generation; unreachable objects they found; the
+        #: longest (ns).
+        self.gc_runs = [0, 0, 0]
+        self.gc_found = 0
+        self.gc_max_ns = 0
 
     @staticmethod
     def _warnings_warn(msg: str) -> None:
@@ -238,7 +261,10 @@ class RealtimeClock:
             libc = self._libc
             if libc is None or not hasattr(libc, "mlockall"):
                 self.missing.append("mlockall (no libc)")
-            elif libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+            # MCL_ONFAULT (Linux >= 4.4): pages lock once touched; without it every mapped page
+            # of numpy's and scipy's libraries is read in and locked, most never used.
+            elif (libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0
+                  and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0):
                 err = ctypes.get_errno()
                 self.missing.append(f"mlockall ({os.strerror(err)}; raise RLIMIT_MEMLOCK or "
                                     "grant CAP_IPC_LOCK)")
@@ -253,7 +279,7 @@ class RealtimeClock:
         gc_was = gc.isenabled()
         gc.collect()
         gc.freeze()  # what exists now is never scanned again
-        gc.disable()
+        gc.disable()  # collections run in the slack instead (wait)
 
         def _gc_back() -> None:
             gc.unfreeze()
@@ -324,6 +350,9 @@ class RealtimeClock:
         mono = time.monotonic_ns
         wake = target - self.spin_ns
         now = mono()
+        if wake - now > GC_SLACK_NS or gc.get_count()[0] > GC_FORCE:
+            self._collect()
+            now = mono()
         if wake > now:
             fn = self._sleep_abs
             if fn is not None:
@@ -361,6 +390,19 @@ class RealtimeClock:
         elif self.stalled:
             self.stalled = 0
         return late * 1e-9
+
+    def _collect(self) -> None:
+        """The collection CPython would make now, if one is due (module docstring)."""
+        young, mid, old = gc.get_count()
+        if young < GC_YOUNG:
+            return
+        gen = 2 if old >= GC_OLDER else 1 if mid >= GC_OLDER else 0
+        t0 = time.monotonic_ns()
+        self.gc_found += gc.collect(gen)
+        took = time.monotonic_ns() - t0
+        self.gc_runs[gen] += 1
+        if took > self.gc_max_ns:
+            self.gc_max_ns = took
 
 
 def _why(exc: BaseException) -> str:

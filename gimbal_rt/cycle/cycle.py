@@ -19,8 +19,8 @@ Owns :class:`Cycle`: per cycle k, on the clock it is handed,
    hardware's torque quantum handed to the controller then; ``hardware.health()`` names a
    cause -> quick stop, QUICK_STOPPED, then FAULT once the drives are disabled; ``fault_reset``
    / ``enable`` -> ``hardware.enable()``, HOLDING at the current pose once
-   ``hardware.enabled`` (a cause instead: event ``enable_failed``); N deadline misses in a
-   row, or a stall of as many cycles, are a cause too;
+   ``hardware.enabled`` (a cause instead: event ``enable_failed``); N cycles skipped by
+   stalls in a row are a cause too (cycles that ran late are counted: they still controlled);
 4. a stale measurement (``hardware.fresh[i]`` False: its TPDO1 did not come) bridged for this
    cycle by the observer's prediction (FTC modes; else the last value advanced by its rate);
    one ``bridged`` event when bridging starts on an axis and one when it ends (with the
@@ -73,7 +73,7 @@ from gimbal_rt.cycle.sinks import Sink
 from gimbal_rt.cycle.spec import CycleSpec
 from gimbal_rt.cycle.timing import TimingStats
 from gimbal_rt.hardware import Hardware
-from gimbal_rt.model import default_params, optical_axis
+from gimbal_rt.model import optical_axis
 from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig, validate_goal
 from gimbal_rt.planner.goals import ID_MAX
 
@@ -166,8 +166,12 @@ class Cycle:
         self.clock: Clock = clock if clock is not None else LockstepClock()
         self.inbox = inbox if inbox is not None else GoalInbox()
         self.timing = TimingStats()
+        self._grace_k = 0  # cycles before it: deadline misses counted, never a stop
         self.dt = spec.dt
-        params = spec.params if spec.params is not None else default_params()
+        params = spec.params
+        if params is None:  # the model is decided by the entry point, never guessed here
+            raise ValueError("CycleSpec.params: the controller's model must be given (the "
+                             "entry point decides it, with the gains)")
         # Optional capability (gimbal_rt.hardware): position targets to the drives' cascades.
         self._position = bool(getattr(hw, "position_mode", False))
         if self._position != (spec.mode == "drive-pid") and (controller is None
@@ -182,7 +186,7 @@ class Cycle:
             self._tau_actual: Sequence[float] = hw.tau_actual  # type: ignore[attr-defined]
             self._write_positions = hw.write_positions  # type: ignore[attr-defined]
         elif controller is None:
-            gc_ = GimbalController(spec.gains, spec.controller)
+            gc_ = GimbalController(spec.gains, spec.controller, params=params)
             if spec.q0 is not None:
                 gc_.reset(spec.q0, spec.qd0 if spec.qd0 is not None else _ZERO3,
                           hold=not spec.feedforward)
@@ -435,11 +439,7 @@ class Cycle:
                 self._stalled(k, stalled, late)
             if clock.hopped:
                 tm.phase_hops += 1
-            tm.record(late_ns, comp_ns, bus_ns, missed)
-            if missed and self.spec.overrun_limit is not None and self.state.running \
-                    and tm.in_a_row >= self.spec.overrun_limit:
-                self._emit(k, "timing", {"overruns": tm.in_a_row, "lateness_us": late * 1e6})
-                self._quick_stop(k, f"loop: {tm.in_a_row} deadline misses in a row")
+            tm.record(late_ns, comp_ns, bus_ns, missed)  # a late cycle still controls: no stop
             lat_us, comp_us, bus_us = late_ns * 1e-3, comp_ns * 1e-3, bus_ns * 1e-3
         else:
             lat_us = comp_us = bus_us = 0.0
@@ -466,7 +466,7 @@ class Cycle:
             on_cycle(row)
         arr = self._arrivals
         while arr and arr[0][0] <= k:
-            self._arrived(k, s)
+            self._arrived(k, s, qm)
         self.k = k + 1
         # Off the timed path: the hardware's and the sinks' hand-over work (a thread woken in
         # the middle of the cycle would take the GIL from it; woken now, it has the time until
@@ -644,15 +644,18 @@ class Cycle:
             self._emit(k, "goal_replaced", {"id": old, "by": by})
         self._arrivals.clear()
 
-    def _arrived(self, k: int, state: tuple[float, ...]) -> None:
+    def _arrived(self, k: int, state: tuple[float, ...], q_meas: Sequence[float]) -> None:
         _, gid, target = self._arrivals.pop(0)
+        # the true pose where the hardware knows it (a simulation), else the sensors' (drives)
+        src = "truth" if not math.isnan(state[0]) else "sensors"
+        q = state[:3] if src == "truth" else tuple(q_meas[:3])
         err: float | None = None
-        if not math.isnan(state[0]):
+        if not any(math.isnan(x) for x in q):
             tgt = np.asarray(target, dtype=float)
-            axis = optical_axis(np.asarray(state[:3]))
+            axis = optical_axis(np.asarray(q, dtype=float))
             c = float(np.dot(axis, tgt) / (np.linalg.norm(axis) * np.linalg.norm(tgt)))
             err = math.degrees(math.acos(max(-1.0, min(1.0, c))))
-        self._emit(k, "goal_reached", {"id": gid, "error_deg": err})
+        self._emit(k, "goal_reached", {"id": gid, "error_deg": err, "from": src})
 
     def _command(self, k: int, request: Mapping[str, Any], ticket: Ticket | None) -> None:
         cmd = request.get("command")
@@ -827,9 +830,10 @@ class Cycle:
         tm.record_stall(skipped)
         self._emit(k, "timing", {"overruns": tm.in_a_row, "lateness_us": late * 1e6,
                                  "stall_ms": late * 1e3, "skipped": skipped})
-        lim = self.spec.overrun_limit
-        if lim is not None and self.state.running and skipped >= lim:
-            self._quick_stop(k, f"loop: stalled {late * 1e3:.1f} ms ({skipped} cycles missed)")
+        lim, n = self.spec.overrun_limit, tm.skipped_in_a_row
+        if lim is not None and self.state.running and n >= lim and k >= self._grace_k:
+            self._quick_stop(k, f"loop: stalled, {n} cycles missed in a row (the last stall "
+                             f"{late * 1e3:.1f} ms)")
 
     def _quick_stop(self, k: int, cause: str) -> None:
         self._stop_on = False
@@ -904,6 +908,8 @@ class Cycle:
             # read now: a fieldbus knows its drives' torque resolution once they are up
             qt = self.hardware.torque_quantum
             set_quantum(qt if qt is not None and all(x > 0.0 for x in qt) else None)
+        if not self._armed:  # the first hold: its first cycles' timing counted, not a stop
+            self._grace_k = k + math.ceil(self.spec.overrun_grace / self.dt - 1e-9)
         if not self._armed and self.spec.q0 is not None:
             self._armed = True
             self._set_state(k, State.HOLDING, None)
@@ -922,7 +928,7 @@ class Cycle:
             # hold of the pose alone, as the I-PD form's is the integrators' (bumpless)
             ipd.reset(pose, _ZERO3, _ZERO3, w=1.0)
         self._hold(pose)
-        self.timing.in_a_row = 0
+        self.timing.in_a_row = self.timing.skipped_in_a_row = 0
         self._set_state(k, State.HOLDING, None)
 
     def _hold(self, pose: tuple[float, float, float]) -> None:

@@ -62,8 +62,12 @@ class CycleSpec:
     the reference comes from ``setpoints`` / ``sines`` only, and goals are refused);
     ``q0`` / ``qd0``: where the controller and reference start (None: at the first
     measurement once the drives are enabled, the service's "hold where it is");
-    ``overrun_limit``: deadline misses in a row that stop the gimbal (None: never, only
-    counted); ``params``: the model for the feed-forward (None: the shipped parameters).
+    ``overrun_limit``: cycles missed in a row (skipped by stalls, the late ones that ran not
+    ending the run) that stop the gimbal (None: never, only counted; a cycle that ran late
+    still controls: counted, never a stop); ``overrun_grace``: s after the first hold in which
+    they are only counted
+    (its first cycles, while the service finishes its start-up); ``params``: the model for
+    the feed-forward (None: the shipped parameters).
     """
 
     gains: Gains
@@ -78,6 +82,7 @@ class CycleSpec:
     goals: tuple[ScheduledGoal, ...] = ()
     dt: float = 1e-3
     overrun_limit: int | None = 3
+    overrun_grace: float = 0.0  # s after the first hold: deadline misses counted, no stop
     params: GimbalParams | None = None
     name: str = "cycle"
     meta: Mapping[str, Any] = field(default_factory=dict)
@@ -100,6 +105,8 @@ class CycleSpec:
         lim = self.overrun_limit
         if lim is not None and (isinstance(lim, bool) or not isinstance(lim, int) or lim < 1):
             raise ValueError(f"cycle overrun_limit: expected an integer >= 1 or None, got {lim!r}")
+        if not (math.isfinite(self.overrun_grace) and 0.0 <= self.overrun_grace <= 60.0):
+            raise ValueError(f"cycle overrun_grace: expected 0..60 s, got {self.overrun_grace!r}")
         for s in self.sines:
             if s.axis not in (1, 2, 3):
                 raise ValueError(f"cycle sine axis: expected 1..3, got {s.axis!r}")

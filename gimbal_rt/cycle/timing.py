@@ -86,6 +86,9 @@ class TimingStats:
         self.skipped = 0
         self.in_a_row = 0
         self.max_in_a_row = 0
+        #: Cycles a stall skipped since the last cycle on time (late ones do not end the run):
+        #: the loop's stop rule, cycles in which no torque was computed at all.
+        self.skipped_in_a_row = 0
         #: Phase hops of the clock's guard (gimbal_rt.cycle.phase.PhaseGuard).
         self.phase_hops = 0
 
@@ -102,6 +105,7 @@ class TimingStats:
                 self.max_in_a_row = self.in_a_row
         else:
             self.in_a_row = 0
+            self.skipped_in_a_row = 0
 
     def record_stall(self, skipped: int) -> None:
         """A stall of the loop: ``skipped`` cycles that never ran count as misses in a row."""
@@ -109,6 +113,7 @@ class TimingStats:
         self.stalls += 1
         self.skipped += skipped
         self.in_a_row += skipped
+        self.skipped_in_a_row += skipped
         if self.in_a_row > self.max_in_a_row:
             self.max_in_a_row = self.in_a_row
 

@@ -11,8 +11,10 @@ Position targets (mode CSP, the drives' own cascade closing the loop): a master 
 Frames that could not be the drives' (a TPDO1 that jumps, a duplicate, a spoofed boot-up, a
 foreign SYNC, a contradicting heartbeat): never used as measurements (``fresh`` stays False, the
 cycle bridges), counted in :meth:`FieldbusHardware.bus_counts` and handed to the cycle as
-``bus_spoof`` events by :meth:`FieldbusHardware.bus_report`. ``disabled``: every drive's power
-stage off (a quick stop's ramps ended), which the cycle waits for before FAULT.
+``bus_spoof`` events by :meth:`FieldbusHardware.bus_report`; so is a TPDO1 of an earlier SYNC
+than the last one sent (``stale``, by its SYNC counter: the drive's, late, not used either).
+``disabled``: every drive's power stage off (a quick stop's ramps ended), which the cycle
+waits for before FAULT.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ expedited SDO client, the start-up checks (every node boots once, is the device 
 describes), reading the scaling (0x6076, 0x608F, 0x6090, 0x6091) at start-up and never assuming
 it, writing the cycle period it runs at (0x1006), mapping the PDOs from the EDS (CST: RPDO1
 controlword + target torque; CSP: RPDO2 controlword + target position; TPDO1, TPDO2), the walk
-to OPERATION ENABLED, then per cycle: SYNC out, the TPDO1s in (positions and velocities in SI),
+to OPERATION ENABLED, then per cycle: SYNC out with its CiA-301 counter (1..``sync_overflow``,
+written to each drive's 0x1019 at start-up), the TPDO1s in (positions and velocities in SI),
 the RPDOs out (torques in SI converted to per mille, or positions to counts). It prints the bus
 load of the configured cycle at start-up. One master per bus: before it sends anything it
 listens (OTHER_MASTER_LISTEN_S, at least 3 cycles) for frames only a master sends and
@@ -32,6 +33,16 @@ position jumps further than the last one used allows (:func:`accel_bound`) is no
 cycle bridges it), nor is one beyond one per SYNC sent; a SYNC this master did not send and
 a heartbeat that contradicts the node's PDOs are counted. :meth:`Cia402Master.bus_counts` gives
 the counters, :meth:`Cia402Master.bus_report` what changed since it was last asked.
+
+Frames matched to their SYNC: each TPDO1 carries the counter of the SYNC its sample was latched
+at (0x2051). Only one of the SYNC just sent is used (``fresh``); one of an earlier SYNC (a drive
+answering late, after the next SYNC went out) is ``stale``: counted, not used, the cycle
+bridges that node (as for a missing TPDO1), and it pays that SYNC's answer off the node's
+debt. One whose counter this master never sent (0: the answer to a SYNC without a counter, a
+foreign one; above the overflow value; above the highest counter sent so far) answers no SYNC
+of ours: a spoof sign, ``unsent_counter``, not used and not taken as a sign of life. A frame a
+whole multiple of ``sync_overflow`` SYNCs late has the current counter: the plausibility bound
+is what still stands in its way (at 1 kHz and 240, 240 ms late: a stall the health limits see).
 
 Must not import ``drive_emulator``: the master cannot tell an emulated drive from a real one.
 Lockstep: give ``pump`` (e.g. an embedded emulator's ``poll``) and every wait becomes "let the
@@ -76,6 +87,7 @@ from protocol.pdo import (
     RPDO_MAP,
     TPDO_COMM,
     TPDO_MAP,
+    Codec,
     PdoLayout,
     compile_codec,
     layout_from_dictionary,
@@ -110,7 +122,8 @@ BRAKE_RELEASE_MS = 50
 SHUTDOWN_RAMP_S = 0.5
 #: What :meth:`Cia402Master.bus_counts` counts per node (key: what is counted), besides
 #: ``foreign_sync`` (SYNCs this master did not send, for the whole bus).
-BUS_COUNTERS = ("implausible", "duplicate", "spoofed_boot", "heartbeat")
+BUS_COUNTERS = ("implausible", "duplicate", "spoofed_boot", "heartbeat", "unsent_counter",
+                "stale")
 
 #: Called for every frame sent and received: (CLOCK_MONOTONIC s, arbitration id, data, is_rx).
 FrameTap = Callable[[float, int, bytes, bool], None]
@@ -186,9 +199,15 @@ class MasterConfig:
     tpdo_timeout: float | None = None  # s a cycle waits for its TPDO1s (None: half a cycle)
     dup_window: float = 0.05  # s listened after boot-ups / first SDO answers for duplicates
     enable_timeout: float = 1.0  # s (of cycles) allowed for the walk to OPERATION ENABLED
+    #: s of the first walk in which TPDO1s missing in a row are tolerated (zero torque, brakes)
+    enable_grace: float = ENABLE_GRACE_S
+    #: periods without a SYNC before the drives fault (0x2031 = 10x); None: the drive's own
+    sync_watchdog_periods: float | None = None
     #: rad/s^2 bounding a TPDO1's jump (docs/fieldbus.md); None: accel_bound of the model's
     #: default parameters and the drives' torque limit (0x6076 x 0x6072); 0: no check
     accel_max: float | None = None
+    #: CiA 301 synchronous counter overflow value (0x1019, 2..240): SYNCs carry 1..this
+    sync_overflow: int = 240
 
     def __post_init__(self) -> None:
         if not self.nodes or not all(isinstance(n, int) and 1 <= n <= 127 for n in self.nodes):
@@ -214,6 +233,15 @@ class MasterConfig:
             raise ValueError(f"fieldbus.tpdo_timeout: expected > 0 s, got {self.tpdo_timeout!r}")
         if not self.dup_window >= 0:
             raise ValueError(f"fieldbus.dup_window: expected >= 0 s, got {self.dup_window!r}")
+        if not self.enable_grace >= 0:
+            raise ValueError(f"fieldbus.enable_grace: expected >= 0 s, got {self.enable_grace!r}")
+        if self.sync_watchdog_periods is not None and not 0.1 <= self.sync_watchdog_periods <= 100:
+            raise ValueError(f"fieldbus.sync_watchdog_periods: expected 0.1..100 periods "
+                             f"(0x2031: 1..1000 tenths), got {self.sync_watchdog_periods!r}")
+        if (isinstance(self.sync_overflow, bool) or not isinstance(self.sync_overflow, int)
+                or not 2 <= self.sync_overflow <= 240):
+            raise ValueError(f"fieldbus.sync_overflow: expected an integer 2..240 (CiA 301 "
+                             f"0x1019), got {self.sync_overflow!r}")
         if self.accel_max is not None and not (0 <= self.accel_max < math.inf):
             raise ValueError(f"fieldbus.accel_max: expected a finite number >= 0 rad/s^2 or "
                              f"None, got {self.accel_max!r}")
@@ -265,7 +293,10 @@ class Cia402Master:
         self.load: BusLoad | None = None
         #: Called for every frame sent and received (the MCAP /can/frames channel); O(1).
         self.frame_tap: FrameTap | None = None
-        self._sync = can.Message(arbitration_id=SYNC, data=b"", is_extended_id=False)
+        self._sync = can.Message(arbitration_id=SYNC, data=bytearray(1), is_extended_id=False)
+        self._cnt = 0  # counter of the last SYNC sent (1..sync_overflow; 0: none yet)
+        self._cnt_top = 0  # the highest counter sent so far (sync_overflow once it wrapped)
+        self._overflow = cfg.sync_overflow
         self._rpdo_st = struct.Struct("<Hi" if self.csp else "<Hh")
         self._rpdo = [can.Message(arbitration_id=(0x300 if self.csp else 0x200) + x,
                                   data=bytearray(self._rpdo_st.size), is_extended_id=False)
@@ -276,9 +307,9 @@ class Cia402Master:
         # has it once, as sent).
         self._own_ids = frozenset([NMT, SYNC, *(SDO_RX + x for x in cfg.nodes),
                                    *(m.arbitration_id for m in self._rpdo)])
-        self._tpdo1: dict[int, tuple[int, struct.Struct]] = {}
-        self._tpdo2: dict[int, tuple[int, struct.Struct]] = {}
-        self._tpdo3: dict[int, tuple[int, struct.Struct]] = {}
+        self._tpdo1: dict[int, tuple[int, Codec]] = {}
+        self._tpdo2: dict[int, tuple[int, Codec]] = {}
+        self._tpdo3: dict[int, tuple[int, Codec]] = {}
         self._pos_f = [0.0] * n
         self._vel_f = [0.0] * n
         self._nm_per = [0.0] * n
@@ -306,6 +337,8 @@ class Cia402Master:
         self.spoofed_boot = [0] * n  # boot-ups of a node that went on sending (not restarts)
         self.hb_contradiction = [0] * n  # heartbeats saying other than the node's PDOs do
         self.foreign_sync = 0  # SYNCs this master did not send
+        self.stale = [0] * n  # TPDO1s of an earlier SYNC than the last one sent (not used)
+        self.unsent_counter = [0] * n  # TPDO1s with a SYNC counter never sent (not used)
         self._reported = {what: [0] * n for what in BUS_COUNTERS}
         self._reported_sync = 0
         self._acc_k = [-1] * n  # SYNC interval of the last TPDO1 used (-1: none since start)
@@ -362,6 +395,10 @@ class Cia402Master:
                 self._cause = f"bus: send of 0x{msg.arbitration_id:03X} failed: {exc}"
 
     def _send_sync(self) -> None:
+        c = self._cnt = 1 if self._cnt >= self._overflow else self._cnt + 1
+        if c > self._cnt_top:
+            self._cnt_top = c
+        self._sync.data[0] = c
         if self._echoes:  # its echo is ours; at most two owed (an echo lost is not a debt)
             self._sync_owed = self._sync_owed + 1 if self._sync_owed < 2 else 2
         self._tx(self._sync)
@@ -386,8 +423,8 @@ class Cia402Master:
         if t1 is not None:
             i, st = t1
             if len(msg.data) >= st.size:
-                pos, vel = st.unpack_from(msg.data)
-                self._on_tpdo1(i, pos, vel)
+                pos, vel, cnt = st.unpack_from(msg.data)
+                self._on_tpdo1(i, pos, vel, cnt)
             return
         t2 = self._tpdo2.get(cob)
         if t2 is not None:
@@ -462,17 +499,26 @@ class Cia402Master:
         if self._cause is None:
             self._cause = f"node {node}: boot-up seen (the drive restarted)"
 
-    def _on_tpdo1(self, i: int, pos: int, vel: int) -> None:
-        """A TPDO1: used (``q``, ``qd``, ``fresh``) if the node owes one (one per SYNC) and it is
-        plausible after the last one used (docs/fieldbus.md), else counted and dropped. The
+    def _on_tpdo1(self, i: int, pos: int, vel: int, cnt: int) -> None:
+        """A TPDO1: used (``q``, ``qd``, ``fresh``) if it answers the SYNC just sent (its
+        counter ``cnt``), the node owes one (one per SYNC) and it is plausible after the last
+        one used (docs/fieldbus.md), else counted and dropped (stale: an earlier SYNC's). The
         dropped ones of intervals where nothing was used are a candidate track: two intervals
         in a row of one frame each that agree with each other are the drive's own sensor that
         moved (a sensor fault, the FTC's business), and :meth:`_check` uses the second."""
+        if cnt != self._cnt and (cnt == 0 or cnt > self._cnt_top):
+            self.unsent_counter[i] += 1  # answers no SYNC of ours: no sign of life either
+            return
         k = self.k
         self._rx_k[i] = k
         if self._boot_k[i] >= 0:  # it answers SYNCs after its boot-up: it did not restart
             self._boot_k[i] = -1
             self.spoofed_boot[i] += 1
+        if cnt != self._cnt:
+            self.stale[i] += 1
+            if self._owed[i] > 1:  # that SYNC's answer came, late; this one's is still owed
+                self._owed[i] -= 1
+            return
         rx_n = self._rx_n
         r = rx_n[i] = rx_n[i] + 1
         owed = self._owed
@@ -864,9 +910,14 @@ class Cia402Master:
         self._acc_k[i] = -1
         self._cand_k[i] = -1
         w = self.sdo_write
+        # CiA 301: 0x1019 changes only while 0x1006 is 0
+        w(node, 0x1006, 0, 0, "configure")
+        w(node, 0x1019, 0, cfg.sync_overflow, "configure")
         w(node, 0x1006, 0, round(cfg.cycle * 1e6), "configure")
         if not cfg.sync_watchdog:
             w(node, 0x2031, 0, 0, "configure")
+        elif cfg.sync_watchdog_periods is not None:
+            w(node, 0x2031, 0, max(1, round(cfg.sync_watchdog_periods * 10)), "configure")
         w(node, 0x1017, 0, cfg.heartbeat_ms, "configure")
         # a quick stop ramps down on the drive's quick-stop torque, then disables (never assumed)
         w(node, 0x605A, 0, QuickStop.QUICK_STOP_RAMP, "configure")
@@ -923,8 +974,9 @@ class Cia402Master:
                                       f"{'position' if self.csp else 'torque'} (EDS)")
                 self._rpdo[i].arbitration_id = lay.cob_id
             elif number == 1:
-                if [o.index for o in lay.objects] != [0x6064, 0x606C]:
-                    raise MasterError(f"{where}: TPDO1 must map position + velocity actual")
+                if [o.index for o in lay.objects] != [0x6064, 0x2052, 0x2051]:
+                    raise MasterError(f"{where}: TPDO1 must map position actual, velocity "
+                                      f"actual (24 bit) + the SYNC counter of the sample")
                 self._tpdo1[lay.cob_id] = (i, st)
             elif number == 3:
                 if [o.index for o in lay.objects] != [0x2041]:
@@ -964,11 +1016,14 @@ class Cia402Master:
     def bus_counts(self) -> dict[str, object]:
         """The frames that could not be the drives' since the start (status): per node (in the
         order of ``nodes``) the TPDO1s not used as implausible or duplicate, the boot-ups of a
-        node that went on sending, the contradicting heartbeats; the foreign SYNCs. Any
-        thread (copies of lists of ints)."""
+        node that went on sending, the contradicting heartbeats, the TPDO1s with a SYNC counter
+        never sent; the foreign SYNCs; and the stale TPDO1s (an earlier SYNC's, not used: the
+        drive's own, late, no spoof sign). Any thread (copies of lists of ints)."""
         return {"nodes": list(self.nodes), "implausible": list(self.implausible),
                 "duplicate": list(self.duplicate), "spoofed_boot": list(self.spoofed_boot),
-                "heartbeat": list(self.hb_contradiction), "foreign_sync": self.foreign_sync}
+                "heartbeat": list(self.hb_contradiction),
+                "unsent_counter": list(self.unsent_counter), "foreign_sync": self.foreign_sync,
+                "stale": list(self.stale)}
 
     def bus_report(self) -> list[tuple[str, int | None, int, int]]:
         """What was counted since the last call: (what, node or None for SYNC, count since,
@@ -977,7 +1032,8 @@ class Cia402Master:
         out: list[tuple[str, int | None, int, int]] = []
         for what, counts in (("implausible", self.implausible), ("duplicate", self.duplicate),
                              ("spoofed_boot", self.spoofed_boot),
-                             ("heartbeat", self.hb_contradiction)):
+                             ("heartbeat", self.hb_contradiction),
+                             ("unsent_counter", self.unsent_counter), ("stale", self.stale)):
             seen = self._reported[what]
             for i, c in enumerate(counts):
                 if c != seen[i]:
@@ -1053,7 +1109,8 @@ class Cia402Master:
 
     def _begin_walk(self) -> None:
         if self._grace_end < 0:  # the first walk after start-up
-            self._grace_end = self.k + math.ceil(ENABLE_GRACE_S / self.config.cycle - 1e-9)
+            self._grace_end = self.k + math.ceil(self.config.enable_grace / self.config.cycle
+                                                 - 1e-9)
         self._phase = _ENABLING
         self._walk_end = self.k + max(1, math.ceil(self.config.enable_timeout
                                                    / self.config.cycle - 1e-9))
@@ -1164,9 +1221,9 @@ class Cia402Master:
         watching = self._phase != _OFF
         # During the first walk to OPERATION ENABLED the drives carry zero torque and a cold
         # drive process may answer its first SYNCs late: there a TPDO1 run is a cause only
-        # after ENABLE_GRACE_S (a drive that stays silent is still found within 50 ms).
+        # after enable_grace (a drive that stays silent is still found within it).
         if self._phase != _ENABLED and self.k < self._grace_end:
-            limit = max(limit, math.ceil(ENABLE_GRACE_S / self.config.cycle - 1e-9))
+            limit = max(limit, math.ceil(self.config.enable_grace / self.config.cycle - 1e-9))
         hb_limit = self._hb_limit
         now = self.now() if hb_limit and watching else 0.0
         k = self.k

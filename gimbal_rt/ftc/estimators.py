@@ -65,7 +65,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["FaultRls", "FaultPinv", "FaultEstimator"]
+__all__ = ["FaultRls", "FaultPinv", "FaultEstimator", "KinematicFault"]
 
 
 class FaultRls:
@@ -330,3 +330,340 @@ class FaultPinv:
 
 
 FaultEstimator = FaultRls | FaultPinv
+
+
+def _solve3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: float,
+            b1: float, b2: float, b3: float) -> tuple[float, float, float] | None:
+    """The symmetric 3x3 system A x = b by Cramer's rule (None when singular)."""
+    c11 = a22 * a33 - a23 * a23
+    c12 = a13 * a23 - a12 * a33
+    c13 = a12 * a23 - a13 * a22
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    if not det > 0.0 and not det < 0.0:
+        return None
+    c22 = a11 * a33 - a13 * a13
+    c23 = a12 * a13 - a11 * a23
+    c33 = a11 * a22 - a12 * a12
+    return ((c11 * b1 + c12 * b2 + c13 * b3) / det, (c12 * b1 + c22 * b2 + c23 * b3) / det,
+            (c13 * b1 + c23 * b2 + c33 * b3) / det)
+
+
+class KinematicFault:
+    """Both sensors of one axis, (gamma_q, f_q, gamma_qd, f_qd), from kinematics first.
+
+    Plant-independent part (q' = qd, and the velocity is a count difference over the cycle):
+    from an onset (anchor a: raw reading y_a, trusted position q_a) the raw position increment
+    z_k = y_q,k - y_a is regressed on the integrated raw velocity S_k = sum dt y_qd, the time
+    T_k since the anchor and 1:
+
+        z_k = rho S_k + c T_k + J,   rho = gamma_q / gamma_qd,  f_qd = -c / rho,  J: the jump
+
+    (growing window: a fault is constant until the next change; a prior ``rho_info`` keeps rho
+    at its previous value until the axis has moved). That leaves one unknown, the common scale
+    s = gamma_qd (then gamma_q = s rho and f_q = y_a + J - s rho q_a, the onset's continuity).
+    The scale is chosen from two plant-independent hypotheses, "the velocity gain did not
+    change" (s = previous gamma_qd) and "the position gain did not change" (s = previous
+    gamma_q / rho), by the dynamics: a model a = th_u u + th_v v + th_g g + th_0 of this axis,
+    fitted (RLS, ``dyn_memory`` samples of ``decimation`` cycles) on the trusted sensors
+    while nothing is suspected, i.e. the plant's own dynamics, not the controller's model; the
+    hypothesis whose accelerations it explains better wins once the episode has
+    ``dyn_min`` samples of excitation. Until then the velocity-gain hypothesis holds.
+
+    Guard: an estimate outside ``gamma_bounds`` falls back to the raw sensors (1, 0, 1, 0)
+    for the rest of the episode (``fallbacks`` counts it). Estimates within (``snap_gamma``,
+    ``snap_q``, ``snap_qd``) of the healthy sensor are the healthy sensor. Scalar float code,
+    O(1) per cycle except at an onset (one pass over the ring of ``ring`` cycles).
+    """
+
+    __slots__ = ("gq", "fq", "gv", "fv", "episodes", "fallbacks", "open", "age", "_dt", "_ring",
+                 "_ry", "_rv", "_rk", "_rq", "_ri", "_n", "_ya", "_qa", "_S", "_T",
+                 "_rho0", "_gq0", "_gv0", "_lr", "gmin", "gmax", "_snap", "_dec", "_dn", "_by",
+                 "_bu", "_bg", "_pv", "_pu", "_pg", "_have", "_th", "_R", "_dlam", "_dth",
+                 "_dm", "dyn_min", "_fb", "rho", "scale_choice", "_dth_set", "_quiet_gate", "_km",
+                 "_dr", "_nl", "dyn_learn", "dyn_ratio")
+
+    def __init__(self, dt: float, gamma_bounds: tuple[float, float] = (0.1, 10.0),
+                 rho_info: float = 1e-4, ring: int = 128, snap_gamma: float = 0.03,
+                 snap_q: float = 0.012, snap_qd: float = 0.03, decimation: int = 10,
+                 dyn_memory: float = 200.0, dyn_min: int = 30, quiet_gate: float = 1e-4,
+                 dyn_learn: int = 200, dyn_ratio: float = 0.5) -> None:
+        lo, hi = gamma_bounds
+        if not 0.0 < lo < 1.0 < hi:
+            raise ValueError(f"ftc gamma bounds: expected 0 < lo < 1 < hi, got {gamma_bounds}")
+        if not (dt > 0.0 and rho_info > 0.0 and ring >= 2 and decimation >= 1
+                and dyn_memory > 1.0 and dyn_min >= 1 and quiet_gate > 0.0):
+            raise ValueError("ftc kinematic estimator: expected positive settings")
+        self._dt = float(dt)
+        self.gmin, self.gmax = float(lo), float(hi)
+        self._lr = float(rho_info)
+        self._ring = int(ring)
+        self._ry = [0.0] * ring
+        self._rv = [0.0] * ring
+        self._rk = [0.0] * ring
+        self._rq = [0.0] * ring
+        self._snap = (float(snap_gamma), float(snap_q), float(snap_qd))
+        self._dec = int(decimation)
+        self._dlam = 1.0 - 1.0 / float(dyn_memory)
+        self.dyn_min = int(dyn_min)
+        self.dyn_learn = int(dyn_learn)
+        self.dyn_ratio = float(dyn_ratio)
+        self._quiet_gate = float(quiet_gate)
+        self._th = [0.0, 0.0, 0.0, 0.0]
+        self._R = [0.0] * 10
+        self._dth = [0.0, 0.0, 0.0, 0.0]
+        self._dr = [0.0] * 4
+        self._km = [0.0] * 9
+        self._dm = [0.0] * 6
+        self._nl = 0
+        self.gq = self.gv = 1.0
+        self.fq = self.fv = 0.0
+        self.episodes = self.fallbacks = 0
+        self.open = False
+        self.age = 0
+        self.rho = 1.0
+        self.scale_choice = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.gq = self.gv = 1.0
+        self.fq = self.fv = 0.0
+        self.episodes = self.fallbacks = 0
+        self.open = False
+        self.age = 0
+        self._ri = self._n = 0
+        self._ya = self._qa = self._S = self._T = 0.0
+        self._rho0 = self._gq0 = self._gv0 = 1.0
+        self.rho = 1.0
+        self.scale_choice = 0
+        self._fb = False
+        self._dn = 0
+        self._by = self._bu = self._bg = 0.0
+        self._pv = self._pu = self._pg = 0.0
+        self._have = False
+        for i in range(4):
+            self._th[i] = 0.0
+            self._dth[i] = 0.0
+        for i in range(10):
+            self._R[i] = 0.0
+        for i in range(4):
+            self._dr[i] = 0.0
+        for i in range(9):
+            self._km[i] = 0.0
+        for i in range(6):
+            self._dm[i] = 0.0
+        self._nl = 0
+        self._dth_set = False
+
+    # -- the plant's own dynamics, learnt on trusted sensors ------------------------------
+    def _learn(self, a: float, u: float, v: float, g: float) -> None:
+        """RLS step (information form, 4 regressors) of a = th . (u, v, g, 1)."""
+        lam = self._dlam
+        R = self._R
+        phi = (u, v, g, 1.0)
+        # R packed upper triangle: (00, 01, 02, 03, 11, 12, 13, 22, 23, 33); rhs in _dr
+        idx = 0
+        for i in range(4):
+            for j in range(i, 4):
+                R[idx] = lam * R[idx] + phi[i] * phi[j]
+                idx += 1
+        m = self._dr
+        for i in range(4):
+            m[i] = lam * m[i] + phi[i] * a
+        self._nl += 1
+
+    def _solve_dyn(self) -> bool:
+        """th from the learnt moments (Gaussian elimination with a tiny ridge)."""
+        R = self._R
+        full = [[0.0] * 5 for _ in range(4)]
+        idx = 0
+        for i in range(4):
+            for j in range(i, 4):
+                full[i][j] = full[j][i] = R[idx]
+                idx += 1
+        for i in range(4):
+            full[i][i] += 1e-9 * (1.0 + full[i][i])
+            full[i][4] = self._dr[i]
+        for c in range(4):
+            p = max(range(c, 4), key=lambda r: abs(full[r][c]))
+            if full[p][c] == 0.0:
+                return False
+            full[c], full[p] = full[p], full[c]
+            for r in range(c + 1, 4):
+                f = full[r][c] / full[c][c]
+                for j in range(c, 5):
+                    full[r][j] -= f * full[c][j]
+        x = [0.0] * 4
+        for c in range(3, -1, -1):
+            x[c] = (full[c][4] - sum(full[c][j] * x[j] for j in range(c + 1, 4))) / full[c][c]
+        for i in range(4):
+            if not math.isfinite(x[i]):
+                return False
+            self._dth[i] = x[i]
+        return True
+
+    # -- per cycle --------------------------------------------------------------------------
+    def step(self, yq: float, yv: float, u: float, g: float, vq: float, kr: float,
+             onset: bool, pending: bool = False) -> bool:
+        """One cycle: raw readings, the torque over the cycle, the model's gravity acceleration
+        at the virtual position ``vq`` (0 where none), the kinematic residual ``kr`` under the
+        current estimates; ``onset``: the caller says a change is to be explained (opens an
+        episode anchored before the residual rose); ``pending``: a change may be starting, so
+        the fit holds (it must not absorb a new fault). Returns True when the estimates
+        changed."""
+        ring = self._ring
+        i = self._ri
+        self._ry[i] = yq
+        self._rv[i] = yv
+        self._rk[i] = kr
+        self._rq[i] = vq
+        self._ri = (i + 1) % ring
+        if self._n < ring:
+            self._n += 1
+        # Block means for the dynamics (raw velocity, torque, gravity).
+        self._by += yv
+        self._bu += u
+        self._bg += g
+        self._dn += 1
+        if self._dn == self._dec:
+            inv = 1.0 / self._dec
+            v, uu, gg = self._by * inv, self._bu * inv, self._bg * inv
+            self._by = self._bu = self._bg = 0.0
+            self._dn = 0
+            if self._have:
+                a_raw = (v - self._pv) / (self._dec * self._dt)
+                um, vm, gm = 0.5 * (uu + self._pu), 0.5 * (v + self._pv), 0.5 * (gg + self._pg)
+                if not self.open:
+                    # trusted: learn the plant's acceleration on the virtual sensors
+                    self._learn(a_raw / self.gv, um, (vm - self.fv) / self.gv, gm)
+                elif self._dth_set:
+                    th = self._dth
+                    nk = a_raw - th[1] * vm
+                    pk = th[0] * um + th[2] * gm + th[3]
+                    dm = self._dm
+                    dm[0] += nk * nk
+                    dm[1] += nk
+                    dm[2] += nk * pk
+                    dm[3] += pk
+                    dm[4] += pk * pk
+                    dm[5] += 1.0
+            self._pv, self._pu, self._pg = v, uu, gg
+            self._have = True
+        changed = False
+        if onset:
+            self._open_episode()
+            changed = True
+        elif not self.open:
+            return False
+        self.age += 1
+        self._S += self._dt * yv
+        self._T += self._dt
+        z = yq - self._ya
+        S, T = self._S, self._T
+        m = self._m_add(S, T, z)
+        if (self.age % self._dec == 0 or onset) and not pending:
+            changed = self._estimate(m) or changed
+        return changed
+
+    def _m_add(self, S: float, T: float, z: float) -> list[float]:
+        m = self._km
+        m[0] += S * S
+        m[1] += S * T
+        m[2] += S
+        m[3] += T * T
+        m[4] += T
+        m[5] += 1.0
+        m[6] += S * z
+        m[7] += T * z
+        m[8] += z
+        return m
+
+    def _open_episode(self) -> None:
+        ring = self._ring
+        n = self._n
+        # Anchor: the most recent cycle (before this one) whose residual was quiet.
+        back = 1
+        qg = self._quiet_gate
+        while back < n - 1:
+            j = (self._ri - 1 - back) % ring
+            if -qg < self._rk[j] < qg:
+                break
+            back += 1
+        j = (self._ri - 1 - back) % ring
+        self._ya = self._ry[j]
+        self._qa = self._rq[j]
+        self._rho0 = self.gq / self.gv
+        self._gq0, self._gv0 = self.gq, self.gv
+        self.episodes += 1
+        self.open = True
+        self.age = 0
+        self._fb = False
+        self.scale_choice = 1
+        # the plant's dynamics as learnt so far (frozen over the episode)
+        self._dth_set = self._nl >= self.dyn_learn and self._solve_dyn()
+        for k in range(6):
+            self._dm[k] = 0.0
+        m = self._km
+        for k in range(9):
+            m[k] = 0.0
+        # the samples since the anchor (the current one is added by step)
+        S = T = 0.0
+        for b in range(back - 1, 0, -1):
+            jj = (self._ri - 1 - b) % ring
+            S += self._dt * self._rv[jj]
+            T += self._dt
+            self._m_add(S, T, self._ry[jj] - self._ya)
+        self._S, self._T = S, T
+        self.age = back - 1
+
+    def _estimate(self, m: list[float]) -> bool:
+        lr = self._lr
+        eps = 1e-12
+        sol = _solve3(m[0] + lr, m[1], m[2], m[3] + eps, m[4], m[5] + eps,
+                      m[6] + lr * self._rho0, m[7], m[8])
+        if sol is None:
+            return False
+        rho, c, jump = sol
+        if not (math.isfinite(rho) and rho > 0.0):
+            return self._fallback()
+        self.rho = rho
+        fv = -c / rho
+        # Scale hypotheses: the velocity gain unchanged, or the position gain unchanged.
+        s1 = self._gv0
+        s2 = self._gq0 / rho
+        s = s2 if self.scale_choice == 2 else s1
+        dm = self._dm
+        if self._dth_set and dm[5] >= self.dyn_min and abs(s2 - s1) > 1e-3 * s1:
+            th_v = self._dth[1]
+            # residual of hypothesis s: (n + th_v fv) / s - p, summed squares by moments
+            smm = dm[0] + 2.0 * th_v * fv * dm[1] + th_v * th_v * fv * fv * dm[5]
+            smp = dm[2] + th_v * fv * dm[3]
+            spp = dm[4]
+            j1 = smm / (s1 * s1) - 2.0 * smp / s1 + spp
+            j2 = smm / (s2 * s2) - 2.0 * smp / s2 + spp
+            # a clear win only (the learnt dynamics are not exact): else the choice holds
+            if self.scale_choice == 2 and not j1 < self.dyn_ratio * j2:
+                s = s2
+            elif j2 < self.dyn_ratio * j1:
+                s = s2
+            self.scale_choice = 2 if s == s2 else 1
+        gv = s
+        gq = s * rho
+        fq = self._ya + jump - gq * self._qa
+        if not (self.gmin <= gq <= self.gmax and self.gmin <= gv <= self.gmax):
+            return self._fallback()
+        sg, sq, sv = self._snap
+        if abs(gq - 1.0) <= sg and abs(gv - 1.0) <= sg and abs(fq) <= sq and abs(fv) <= sv:
+            gq, fq, gv, fv = 1.0, 0.0, 1.0, 0.0
+        self._fb = False
+        changed = (gq, fq, gv, fv) != (self.gq, self.fq, self.gv, self.fv)
+        self.gq, self.fq, self.gv, self.fv = gq, fq, gv, fv
+        return changed
+
+    def _fallback(self) -> bool:
+        """The run-away guard: the raw sensors."""
+        if not self._fb:
+            self.fallbacks += 1
+            self._fb = True
+        changed = (self.gq, self.fq, self.gv, self.fv) != (1.0, 0.0, 1.0, 0.0)
+        self.gq, self.fq, self.gv, self.fv = 1.0, 0.0, 1.0, 0.0
+        return changed

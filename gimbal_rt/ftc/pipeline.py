@@ -21,6 +21,11 @@ the model's error (``loop_on_sensor``; back from q_hat over ``loop_blend``). Wit
 sensors the FTC then gives the controller exactly the raw sensors, whatever the plant.
 ``observer = "disturbance"`` (observer.DisturbanceObserver, not the default) replaces both
 observers by position-input ones with a disturbance torque learnt while the axis is quiet.
+Run-away guard (``guard``): an axis whose q_hat was further than ``guard`` from its trusted
+sensor while nothing was suspected (the model's error) falls back to its raw sensors at its
+first fault evidence, as does any axis whose estimate reaches a gamma bound: the estimators
+fitted against such a q_hat run away. ``estimator = "kinematic"`` (option, not usable yet):
+estimators.KinematicFault estimates both sensors of an axis and the loop is on them.
 
 The velocity observer is fed with the fault-free q_hat, not with the position sensor, so that a
 position fault cannot leak into the velocity estimate (thesis 5.3). Must not compute torques and
@@ -94,15 +99,16 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
-from gimbal_rt.ftc.estimators import FaultPinv, FaultRls
+from gimbal_rt.ftc.estimators import FaultPinv, FaultRls, KinematicFault
 from gimbal_rt.ftc.observer import DisturbanceObserver, FullObserver, PositionObserver
+from gimbal_rt.model.params import GimbalParams
 from gimbal_rt.model.scalar import coriolis_matrix as _coriolis
 from gimbal_rt.model.scalar import mass_matrix as _mass
 from gimbal_rt.synthesis.gains import ObserverGains
 
 __all__ = ["FtcConfig", "FtcAxis", "FtcPipeline", "ESTIMATORS"]
 
-ESTIMATORS = ("rls", "pinv")
+ESTIMATORS = ("rls", "pinv", "kinematic")
 OBSERVERS = ("disturbance", "thesis")
 
 
@@ -110,7 +116,9 @@ OBSERVERS = ("disturbance", "thesis")
 class FtcConfig:
     """Configuration of the FTC pipeline (validated)."""
 
-    estimator: str = "rls"  # "rls" (thesis' final) | "pinv" (Eq 5.5, comparison)
+    estimator: str = "rls"  # "rls" (thesis' final) | "pinv" (Eq 5.5, comparison) |
+    #                         "kinematic" (estimators.KinematicFault: both sensors of an axis
+    #                         from kinematics, the scale from the plant's learnt dynamics)
     compensate: bool = False  # the compensated virtual sensor of Eq 5.6-5.8 (comparison)
     memory: float = 0.1  # s, T0 of Eq 5.9 for the position sensors (thesis: lambda 0.9, 100 Hz)
     memory_velocity: float = 0.1  # s, T0 for the velocity sensors
@@ -157,6 +165,15 @@ class FtcConfig:
     loop_on_sensor: bool = True  # close the loop on the virtual position sensor while the
     #                              axis is quiet (no evidence, episode or coast), on q_hat else
     loop_blend: float = 0.2  # s over which the loop goes back from q_hat to the sensor
+    kinematic_settle: float = 0.3  # s: with estimator "kinematic", no new onset this soon
+    #                               after one (the fit is still converging)
+    kinematic_persist: int = 30  # cycles the residual must stay above the gate for a new
+    #                              onset within an episode
+    guard: float = 5e-3  # rad: run-away guard (estimator "rls"): an axis whose observer was
+    #                     this far from its trusted sensor while nothing was suspected (the
+    #                     model's error, learnt while healthy) falls back to its raw sensors
+    #                     at its first fault evidence, and any axis whose estimate reaches
+    #                     gamma_min / gamma_max falls back at once (0: off)
     pinv_window: int = 10  # n of Eq 5.5
     residual_threshold: float = 0.03  # Eq 5.8: |gamma - 1| below which the sensor is trusted
     gamma_min: float = 0.1
@@ -185,7 +202,8 @@ class FtcConfig:
                 raise ValueError(f"ftc.{name}: expected a finite number, got {v!r}")
             if name in ("grace", "coast", "span_position", "span_velocity", "max_hold",
                         "coast_bias", "healthy_position", "healthy_velocity",
-                        "kinematic_gate", "kinematic_hold", "loop_blend"):
+                        "kinematic_gate", "kinematic_hold", "loop_blend",
+                        "kinematic_settle", "guard"):
                 if v < 0.0:
                     raise ValueError(f"ftc.{name}: expected >= 0, got {v}")
             elif v <= 0.0:
@@ -200,6 +218,10 @@ class FtcConfig:
                 self.healthy_samples < 1):
             raise ValueError(f"ftc.healthy_samples: expected an integer >= 1, got "
                              f"{self.healthy_samples!r}")
+        if isinstance(self.kinematic_persist, bool) or not isinstance(
+                self.kinematic_persist, int) or self.kinematic_persist < 1:
+            raise ValueError(f"ftc.kinematic_persist: expected an integer >= 1, got "
+                             f"{self.kinematic_persist!r}")
         if isinstance(self.pinv_window, bool) or not isinstance(self.pinv_window, int) or (
                 self.pinv_window < 1):
             raise ValueError(f"ftc.pinv_window: expected an integer >= 1, got "
@@ -230,7 +252,8 @@ class FtcAxis:
                  "qd_hat", "yv_q", "yv_qd", "_coast_n", "_coast", "_above", "_thr_q", "_p",
                  "_nq", "_nv", "_sqx", "_sqy", "_svx", "_svy", "active", "damping", "b", "_hsnap",
                  "_cb", "_cq", "_cv", "_coast_grav", "_kg", "_klam", "_kn", "_kin",
-                 "kin_residual", "_yq_prev", "_los", "_w", "_wstep", "_dist")
+                 "kin_residual", "_yq_prev", "_los", "_w", "_wstep", "_dist", "kinest",
+                 "_ksettle", "_kpersist", "_kc", "_gn", "fallbacks", "model_error")
 
     def __init__(self, observers: ObserverGains, link: int, config: FtcConfig,
                  gravity_accel: Callable[[float], float]) -> None:
@@ -252,7 +275,7 @@ class FtcAxis:
         self._grav_f = gravity_accel if self.full.gravity_input else _zero
         self._grav_p = gravity_accel if self.pos.gravity_input else _zero
         bounds = (config.gamma_min, config.gamma_max)
-        if config.estimator == "rls":
+        if config.estimator in ("rls", "kinematic"):
             hold = round(config.hold / (config.decimation * config.dt))
             mh = round(config.max_hold / (config.decimation * config.dt))
             self.est_q: FaultRls | FaultPinv = FaultRls(
@@ -270,6 +293,19 @@ class FtcAxis:
         else:
             self.est_q = FaultPinv(config.pinv_window, bounds)
             self.est_qd = FaultPinv(config.pinv_window, bounds)
+        # estimator "kinematic": both sensors from kinematics; est_q / est_qd only carry
+        # its estimates (and episode count) to the virtual sensors and the callers
+        self.kinest = (KinematicFault(config.dt, bounds, snap_gamma=config.residual_threshold,
+                                      snap_q=config.snap_position, snap_qd=config.snap_velocity,
+                                      decimation=config.decimation)
+                       if config.estimator == "kinematic" else None)
+        self._ksettle = round(config.kinematic_settle / config.dt)
+        self._kpersist = config.kinematic_persist
+        self._kc = 0
+        # run-away guard (estimator "rls"): the model error tolerated, rad (0: off)
+        self._gn = config.guard if config.estimator == "rls" else 0.0
+        self.model_error = 0.0  # largest |q_hat - yv_q| while nothing was suspected
+        self.fallbacks = 0
         self._dec = config.decimation
         self._ph_q = (2 * (link - 1)) % config.decimation
         self._ph_v = (2 * (link - 1) + 1) % config.decimation
@@ -335,6 +371,11 @@ class FtcAxis:
         self._kin = 0
         self.kin_residual = 0.0
         self._w = 1.0
+        self._kc = 0
+        self.model_error = 0.0
+        self.fallbacks = 0
+        if self.kinest is not None:
+            self.kinest.reset()
         self.est_q.reset()
         self.est_qd.reset()
         self._nq = self._nv = 0
@@ -380,6 +421,24 @@ class FtcAxis:
             evidence = self._kin > 0
         else:
             evidence = True
+        kin = self.kinest
+        if kin is not None and k >= self._grace:
+            # Kinematic estimator: a residual above the gate is an onset (within an episode
+            # only once the fit has settled and the residual persists).
+            above_k = kr > kg or kr < -kg
+            self._kc = self._kc + 1 if above_k else 0
+            # a jump (10 x the gate) needs no persistence
+            onset = above_k and (not kin.open or (kin.age > self._ksettle and (
+                self._kc >= self._kpersist or kr > 10.0 * kg or kr < -10.0 * kg)))
+            if kin.step(yq, yv, u, self._grav_f(vq), vq, kr, onset,
+                        self._kc > 0 and kin.age > self._ksettle):
+                eq.gamma, eq.offset, ev.gamma, ev.offset = kin.gq, kin.fq, kin.gv, kin.fv
+                vq = (yq - eq.offset) / eq.gamma
+                vv = (yv - ev.offset) / ev.gamma
+            if onset:
+                eq.episodes = kin.episodes
+                self._kc = 0
+                self.kin_residual = 0.0
         gf = self._grav_f(vq)
         full, pos = self.full, self.pos
         if k == 0:
@@ -449,6 +508,35 @@ class FtcAxis:
             self.v_ctrl = yv
             return
         self.active = True
+        if self._gn > 0.0:
+            if self.fallbacks:
+                # fallen back: the raw sensors, the estimators no longer run
+                self.q_ctrl = yq
+                self.v_ctrl = yv
+                return
+            suspected = self._coast > 0 or eq.active or ev.active or (kg > 0.0 and self._kin > 0)
+            if not suspected:
+                d = qh - vq
+                if d > self.model_error or -d > self.model_error:
+                    self.model_error = d if d > 0.0 else -d
+            gl, gh = eq.gmin, eq.gmax
+            if (suspected and self.model_error > self._gn) or not (
+                    gl < eq.gamma < gh and gl < ev.gamma < gh):
+                # The estimators would fit the fault against a q_hat that carries more model
+                # error than a fault (or they have run to their bounds): the raw sensors are
+                # better than what they would make of them.
+                self.fallbacks += 1
+                eq.reset()
+                ev.reset()
+                eq.episodes = ev.episodes = 1
+                self.q_ctrl = yq
+                self.v_ctrl = yv
+                return
+        if kin is not None:
+            # plant-independent: the loop is always on the virtual sensors
+            self.q_ctrl = vq
+            self.v_ctrl = vv
+            return
         if self._los:
             # On the sensor while nothing says it is faulty (then the FTC costs nothing on a
             # plant its model does not match: q_hat carries the model's error); on q_hat at
@@ -495,19 +583,17 @@ class FtcPipeline:
 
     __slots__ = ("config", "axes", "_k", "_r", "_sched", "_cor")
 
-    def __init__(self, observers: ObserverGains, config: FtcConfig | None = None,
-                 gravity_accel2: Callable[[float], float] | None = None) -> None:
-        self.config = config if config is not None else FtcConfig()
-        if gravity_accel2 is None:
-            from gimbal_rt.model import control_model
+    def __init__(self, observers: ObserverGains, config: FtcConfig | None = None, *,
+                 params: GimbalParams) -> None:
+        from gimbal_rt.model import control_model
+        from gimbal_rt.model.dynamics import coefficients
 
-            gravity_accel2 = control_model().gravity_accel2
+        self.config = config if config is not None else FtcConfig()
+        gravity_accel2 = control_model(params).gravity_accel2  # the controller's model's
         self.axes = (FtcAxis(observers, 1, self.config, gravity_accel2),
                      FtcAxis(observers, 2, self.config, gravity_accel2),
                      FtcAxis(observers, 3, self.config, gravity_accel2))
-        from gimbal_rt.model.dynamics import coefficients
-
-        self._k = coefficients()
+        self._k = coefficients(params)
         self._sched = self.config.schedule_input
         self._cor = self.config.coriolis
         a1, a2, a3 = self.axes
@@ -541,6 +627,12 @@ class FtcPipeline:
             a1.step(yq1, yv1, u1)
             a2.step(yq2, yv2, u2)
             a3.step(yq3, yv3, u3)
+
+    @property
+    def fallbacks(self) -> int:
+        """Axes the run-away guard (or the kinematic estimator's) sent to the raw sensors."""
+        return sum(a.fallbacks + (a.kinest.fallbacks if a.kinest is not None else 0)
+                   for a in self.axes)
 
     def estimates(self) -> list[dict[str, float | int | str]]:
         """Current (gamma, offset) of the six sensors, axis by axis."""

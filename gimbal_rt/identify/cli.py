@@ -2,9 +2,11 @@
 
 Owns the ``identify`` sub-command: on the emulated drives behind the fieldbus master on an
 in-process virtual bus (``--bus embedded``, the default, the hardware path of ``gimbal-rt
-sim``; ``--bus none``: the busless model, same plant and sensors, faster), or a refit from a
-log without moving anything (``--from LOG.mcap``). Must not hold excitation or fitting logic
-(gimbal_rt.identify.excitation, gimbal_rt.identify.fit).
+sim``; ``--bus none``: the busless model, same plant and sensors, faster; ``--bus external
+-i/-c``: the drives already on a bus, through the master as ``sim --bus external``), or a
+refit from a log without moving anything (``--from LOG.mcap``); ``--report DIR``: the page of
+gimbal_rt.identify.report. Must not hold excitation, fitting or plotting logic
+(gimbal_rt.identify.excitation, .fit, .report).
 
 Everything a user can get wrong is checked before anything moves: options, output files,
 the plant and scenario files, the limits, the plan against the joint ranges, and that the
@@ -50,9 +52,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", metavar="FILE",
                    help="scenario file giving the simulated drives' start state, sensors, "
                         "seed and [plant] (only those are used)")
-    p.add_argument("--bus", choices=("embedded", "none"), default="embedded",
+    p.add_argument("--bus", choices=("embedded", "none", "external"), default="embedded",
                    help="embedded (default): the emulated drives behind the master on a "
-                        "virtual bus; none: the busless model")
+                        "virtual bus; none: the busless model; external: the drives already "
+                        "on the bus -i/-c (a drive-emulator process or real drives)")
+    p.add_argument("-i", "--interface", help="python-can interface of --bus external")
+    p.add_argument("-c", "--channel", help="python-can channel of --bus external")
+    p.add_argument("-b", "--bitrate", type=int, help="bit rate of --bus external")
+    p.add_argument("--report", metavar="DIR",
+                   help="also write DIR/index.html: measured against predicted torque, the "
+                        "friction curves, the frequency responses (H1, coherence) per axis")
     p.add_argument("--log", metavar="FILE.mcap", help="log every cycle to this MCAP file")
     p.add_argument("--duration", type=float, default=120.0,
                    help="gimbal time of the whole excitation, s (20 .. 120, default 120)")
@@ -79,7 +88,8 @@ def _check(args: argparse.Namespace) -> None:
     if args.from_log is not None:
         given = [o for o, v in (("--plant", args.plant), ("--scenario", args.scenario),
                                 ("--log", args.log), ("--max-velocity", args.max_velocity),
-                                ("--max-torque", args.max_torque)) if v is not None]
+                                ("--max-torque", args.max_torque),
+                                ("-i", args.interface), ("-c", args.channel)) if v is not None]
         if given:
             raise ValueError(f"--from: refits a log without moving anything; not with "
                              f"{', '.join(given)}")
@@ -89,31 +99,46 @@ def _check(args: argparse.Namespace) -> None:
         if size > MAX_LOG_BYTES:
             raise ValueError(f"--from {args.from_log}: {size} bytes, more than the "
                              f"{MAX_LOG_BYTES} a refit reads")
+    bus_given = args.interface is not None or args.channel is not None
+    if args.from_log is None and args.bus != "external" and bus_given:
+        raise ValueError(f"-i/-c: only with --bus external (not --bus {args.bus})")
+    if args.bus == "external" and args.from_log is None:
+        if args.interface is None:
+            raise ValueError("--bus external: give the bus the drives are on (-i IFACE -c CHAN)")
+        if args.plant is not None:
+            raise ValueError("--plant: not with --bus external: the drives there simulate "
+                             "their own plant (give it to drive-emulator --plant)")
     if args.log is not None:
         from gimbal_rt.log.simlog import check_out
 
         check_out(args.log)
     check_writable(args.out, "--out")
+    if args.report is not None:
+        d = Path(args.report)
+        if d.exists() and not d.is_dir():
+            raise ValueError(f"--report {args.report}: not a folder")
+        # a new folder: that it can be made where it is named (a file tried there, removed)
+        check_writable(d / "index.html" if d.is_dir() else d, "--report")
 
 
 def run(args: argparse.Namespace) -> int:
     from gimbal_rt.identify import excitation as ex
+    from gimbal_rt.model import default_params
 
     _check(args)
+    model = default_params()  # the nominal model, decided once here and handed down
     if args.from_log is not None:
         rec, source, excitation = _from_log(args.from_log)
-        return _finish(args, rec, source, excitation)
+        return _finish(args, rec, source, excitation, model)
     limits = ex.Limits(
         velocity=args.max_velocity if args.max_velocity is not None else ex.Limits.velocity,
         torque=args.max_torque if args.max_torque is not None else ex.Limits.torque)
     cfg = ex.ExcitationConfig(duration=args.duration)
-    from gimbal_rt.model import default_params
     from gimbal_rt.sim.scenario import load_scenario, scenario_from_dict, with_plant
 
     scenario = (load_scenario(args.scenario) if args.scenario is not None
                 else scenario_from_dict({"duration": 1.0}, "identify"))
     scenario = with_plant(scenario, args.plant)
-    model = default_params()
     try:
         rec, plan_text = _excite(args, scenario, cfg, limits, model)
     except ex.LimitCrossed as exc:
@@ -121,13 +146,13 @@ def run(args: argparse.Namespace) -> int:
         return 1
     source = _sha256(args.log) if args.log is not None else hashlib.sha256(
         rec.q_meas.tobytes() + rec.qd_meas.tobytes() + rec.tau.tobytes()).hexdigest()[:16]
-    return _finish(args, rec, source, plan_text)
+    return _finish(args, rec, source, plan_text, model)
 
 
 def _excite(args: argparse.Namespace, scenario: Any, cfg: Any, limits: Any, model: Any
             ) -> tuple[Any, str]:
     from gimbal_rt.identify import excitation as ex
-    from gimbal_rt.sim.runner import plant_params, sim_hardware
+    from gimbal_rt.sim.runner import plant_hash, sim_hardware
 
     plans: list[ex.Plan] = []
 
@@ -135,7 +160,8 @@ def _excite(args: argparse.Namespace, scenario: Any, cfg: Any, limits: Any, mode
         plans.append(ex.build_plan(q0, cfg, limits, model))
         return plans[-1]
 
-    hw = sim_hardware(scenario, bus=args.bus, report=False, params=model)
+    hw = sim_hardware(scenario, bus=args.bus, interface=args.interface, channel=args.channel,
+                      bitrate=args.bitrate, report=False)
     sink: Any = None
     try:
         sinks = []
@@ -146,7 +172,7 @@ def _excite(args: argparse.Namespace, scenario: Any, cfg: Any, limits: Any, mode
             sink = McapSink(args.log, metadata={
                 "kind": "identify", "name": "identify",
                 "started_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-                "params_hash": model.hash, "plant_hash": plant_params(scenario, model).hash,
+                "params_hash": model.hash, "plant_hash": plant_hash(scenario, hw) or "unknown",
                 "bus": args.bus, "clock": "lockstep", "faults": "[]",
                 "torque_quantum": json.dumps(list(quantum) if quantum is not None else None),
                 "identify": json.dumps({"duration": cfg.duration, "seed": cfg.seed,
@@ -242,12 +268,11 @@ def _from_log(path: str) -> tuple[Any, str, str]:
     return rec, _sha256(path), what
 
 
-def _finish(args: argparse.Namespace, rec: Any, source: str, excitation: str) -> int:
+def _finish(args: argparse.Namespace, rec: Any, source: str, excitation: str,
+            nominal: Any) -> int:
     from gimbal_rt.identify import fit as ft
-    from gimbal_rt.model import default_params
     from gimbal_rt.model.params import params_to_toml
 
-    nominal = default_params()
     s = ft.samples(rec)
     result = ft.fit(s, nominal, rec=rec)
     params, mismatch = ft.physical_params(result, nominal)
@@ -256,4 +281,10 @@ def _finish(args: argparse.Namespace, rec: Any, source: str, excitation: str) ->
     print(ft.report(result))
     Path(args.out).write_text(params_to_toml(params, comment))
     print(f"gimbal-rt identify: wrote {args.out} (parameters {params.hash})")
+    if args.report is not None:
+        from gimbal_rt.identify.report import write_identify_report
+
+        page = write_identify_report(args.report, rec, result, nominal, params, source,
+                                     excitation)
+        print(f"gimbal-rt identify: wrote {page}")
     return 0

@@ -41,7 +41,8 @@ from gimbal_rt.model import regressor as rg
 from gimbal_rt.model.params import GimbalParams
 
 __all__ = ["Limits", "ExcitationConfig", "Plan", "Segment", "Recording", "build_plan",
-           "run_excitation", "LimitCrossed", "Refused", "MAX_DURATION", "DT"]
+           "run_excitation", "LimitCrossed", "Refused", "MAX_DURATION", "DT", "MULTISINE_PERIOD",
+           "MULTISINE_FADE", "multisine_lines"]
 
 FloatArray = NDArray[np.float64]
 Triple = tuple[float, float, float]
@@ -236,23 +237,35 @@ class _Builder:
                                                    speed=sign * speed))
 
 
-def _multisine(cfg: ExcitationConfig, n: int, rng: np.random.Generator) -> FloatArray:
-    """Per axis a multisine of interleaved lines (axis i: lines i, i+3, ...) on a 2 s period
-    between f_min and f_max, Schroeder phases plus a random offset, scaled to its RMS."""
-    period = 2.0
+#: The multisine's period (s): its lines are the multiples of 1 / period.
+MULTISINE_PERIOD = 2.0
+#: Cycles of the multisine's fade in and out (no step in torque at its ends).
+MULTISINE_FADE = 250
+
+
+def multisine_lines(cfg: ExcitationConfig, axis: int) -> FloatArray:
+    """The frequencies (Hz) axis ``axis`` (0, 1, 2) is excited at: every third line of the
+    period between f_min and f_max, interleaved with the other axes' (no line shared)."""
+    period = MULTISINE_PERIOD
     lines = np.arange(round(cfg.f_min * period), round(cfg.f_max * period) + 1)
+    return np.asarray(lines[axis::3] / period, dtype=float)
+
+
+def _multisine(cfg: ExcitationConfig, n: int, rng: np.random.Generator) -> FloatArray:
+    """Per axis a multisine of interleaved lines (:func:`multisine_lines`) on a 2 s period
+    between f_min and f_max, Schroeder phases plus a random offset, scaled to its RMS."""
     t = np.arange(n) * DT
     out = np.zeros((n, 3))
     for i in range(3):
-        mine = lines[i::3]
+        mine = multisine_lines(cfg, i) * MULTISINE_PERIOD
         m = len(mine)
         phases = -np.pi * np.arange(m) * (np.arange(m) + 1) / m + rng.uniform(0, 2 * np.pi)
         x = np.zeros(n)
-        for f, ph in zip(mine / period, phases, strict=True):
+        for f, ph in zip(mine / MULTISINE_PERIOD, phases, strict=True):
             x += np.sin(2 * np.pi * f * t + ph)
         x *= cfg.multisine_rms[i] / math.sqrt(m / 2.0)
         # fade in and out over 0.25 s: no step in torque at the ends
-        fade = min(250, n // 4)
+        fade = min(MULTISINE_FADE, n // 4)
         w = np.ones(n)
         w[:fade] = (1 - np.cos(np.pi * np.arange(fade) / fade)) / 2
         w[n - fade:] = w[:fade][::-1]

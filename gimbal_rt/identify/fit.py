@@ -1,12 +1,13 @@
 """The fit: a recorded excitation to identified base parameters, friction and a parameter file.
 
-Owns :func:`samples` (the recording to filtered states, accelerations and the torque that
-acted, offline and zero-phase), :func:`fit` (weighted least squares on the base parameters
-of gimbal_rt.model.regressor and per-axis viscous and Coulomb friction, standard errors from
-the residual covariance, identifiability warnings, a breakaway estimate of the static
-friction), :func:`physical_params` (physical parameters consistent with the identified base
-ones, the nearest to the nominal) and :func:`report` / :func:`params_comment`. Must not move
-anything or read files (gimbal_rt.identify.cli).
+Owns :func:`filtered` and :func:`samples` (the recording to filtered states, accelerations
+and the torque that acted, offline and zero-phase; every cycle, and the rows fitted),
+:func:`fit` (weighted least squares on the base parameters of gimbal_rt.model.regressor and
+per-axis viscous and Coulomb friction, standard errors from the residual covariance,
+identifiability warnings, a breakaway estimate of the static friction),
+:func:`physical_params` (physical parameters consistent with the identified base ones, the
+nearest to the nominal) and :func:`report` / :func:`params_comment`. Must not move anything
+or read files (gimbal_rt.identify.cli).
 
 Timing of the samples (docs/design.md "One cycle"): ``q_meas`` of cycle k is the state at
 SYNC k; the torque computed in cycle k acts over [t_{k+1}, t_{k+2}]. At t_k the second
@@ -41,8 +42,8 @@ from gimbal_rt.model.params import (
     with_friction,
 )
 
-__all__ = ["FitConfig", "Samples", "FitResult", "samples", "fit", "physical_params",
-           "report", "params_comment"]
+__all__ = ["FitConfig", "Samples", "Filtered", "FitResult", "filtered", "samples", "fit",
+           "physical_params", "report", "params_comment"]
 
 FloatArray = NDArray[np.float64]
 
@@ -95,12 +96,26 @@ def _segments_mask(n: int, segments: list[Segment], want_fit: bool) -> NDArray[n
     return m
 
 
-def samples(rec: Recording, cfg: FitConfig = FitConfig()) -> Samples:
-    """The recording as fit samples (see the module docstring); ValueError if too short."""
-    n = rec.cycles
+@dataclass
+class Filtered:
+    """The recording's longest finite stretch, from cycle ``first`` on, zero-phase filtered:
+    states, accelerations and the torque that acted at each t_k (the module docstring);
+    ``bad``: cycles bridged over a gap."""
+
+    first: int
+    q: FloatArray
+    qd: FloatArray
+    qdd: FloatArray
+    tau: FloatArray
+    bad: NDArray[np.bool_]
+
+
+def filtered(rec: Recording, cfg: FitConfig = FitConfig()) -> Filtered:
+    """Every cycle of the recording's finite stretch as the fit sees it (see :func:`samples`,
+    which picks its rows from these)."""
     good = np.all(np.isfinite(rec.q_meas), axis=1) & np.all(np.isfinite(rec.tau), axis=1)
-    if n < 4 * cfg.edge + 100 or good.sum() < n // 2:
-        raise ValueError(f"the recording holds {int(good.sum())} usable cycles: too few to fit")
+    if not good.any():
+        raise ValueError("the recording holds no usable cycles")
     # the longest run of finite cycles (a stop's tail or gaps cut off)
     last = int(np.flatnonzero(good)[-1]) + 1
     first = int(np.flatnonzero(good)[0])
@@ -120,6 +135,18 @@ def samples(rec: Recording, cfg: FitConfig = FitConfig()) -> Samples:
     qdd = np.zeros_like(qf)
     qd[1:-1] = (qf[2:] - qf[:-2]) / (2.0 * dt)
     qdd[1:-1] = (qf[2:] - 2.0 * qf[1:-1] + qf[:-2]) / dt**2
+    return Filtered(first, qf, qd, qdd, uf, bad)
+
+
+def samples(rec: Recording, cfg: FitConfig = FitConfig()) -> Samples:
+    """The recording as fit samples (see the module docstring); ValueError if too short."""
+    n = rec.cycles
+    good = np.all(np.isfinite(rec.q_meas), axis=1) & np.all(np.isfinite(rec.tau), axis=1)
+    if n < 4 * cfg.edge + 100 or good.sum() < n // 2:
+        raise ValueError(f"the recording holds {int(good.sum())} usable cycles: too few to fit")
+    f = filtered(rec, cfg)
+    first, qf, qd, qdd, uf, bad = f.first, f.q, f.qd, f.qdd, f.tau, f.bad
+    dt = rec.dt
     m = len(qf)
     reach = max(3, int(round(1.0 / (cfg.cutoff * dt))))  # the filter's reach, samples
     moving = scipy.ndimage.minimum_filter1d(np.abs(qd), size=2 * reach + 1, axis=0)

@@ -9,7 +9,10 @@ Owns the keys of the MCAP Metadata record ``gimbal_rt`` (all values strings; JSO
 - ``scenario_toml`` (sim) or ``service_toml`` (service): the file's text, as run;
   ``scenario_path`` / ``service_path``: where it was;
 - ``gains_toml`` (the gains as run, in gimbal_rt.synthesis.gains' own format), ``gains_sha256``,
-  ``params_hash`` (gimbal_rt.model.GimbalParams.hash, the controller's model); ``plant_hash``
+  ``params_hash`` (gimbal_rt.model.GimbalParams.hash, the controller's model), ``params_toml``
+  (that model as a parameter file, gimbal_rt.model.params.params_to_toml: exact floats, so
+  replay rebuilds the same model, hash checked), ``params_path`` (the ``--params`` /
+  ``[model] params`` file it came from, "" for the shipped parameters); ``plant_hash``
   (sim: the simulated plant's hash, set by gimbal_rt.log.simlog; "" when unknown);
 - ``torque_quantum`` (JSON list or null), ``torque_limit`` (JSON list), ``faults`` (JSON: the
   injected sensor faults of a simulation, for the report), ``bus``, ``clock``;
@@ -74,13 +77,19 @@ def _triple(v: Any) -> list[float] | None:
 
 def common_metadata(kind: str, name: str, gains: Any, params: Any,
                     torque_quantum: Sequence[float] | None,
-                    torque_limit: Sequence[float] | None) -> dict[str, str]:
+                    torque_limit: Sequence[float] | None,
+                    params_path: str | None = None) -> dict[str, str]:
+    """The keys every log carries; ``params``: the controller's model as run (required: the
+    caller decided it), ``params_path``: the file it was loaded from (None: shipped)."""
+    from gimbal_rt.model.params import params_to_toml
+
     text = gains_toml(gains)
     return {
         "kind": kind, "name": name,
         "started_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "gains_toml": text, "gains_sha256": hashlib.sha256(text.encode()).hexdigest(),
-        "params_hash": str(params.hash),
+        "params_hash": str(params.hash), "params_toml": params_to_toml(params),
+        "params_path": params_path or "",
         "torque_quantum": json.dumps(_triple(torque_quantum)),
         "torque_limit": json.dumps(_triple(torque_limit)),
         "versions": json.dumps(versions()),
@@ -88,11 +97,12 @@ def common_metadata(kind: str, name: str, gains: Any, params: Any,
 
 
 def sim_metadata(scenario: Any, scenario_text: str, gains: Any, params: Any,
-                 hardware: Any, bus: str, realtime: bool) -> dict[str, str]:
+                 hardware: Any, bus: str, realtime: bool,
+                 params_path: str | None = None) -> dict[str, str]:
     """For ``gimbal-rt sim`` (``scenario``: gimbal_rt.sim.scenario.Scenario)."""
     md = common_metadata("sim", scenario.name, gains, params,
                          getattr(hardware, "torque_quantum", None),
-                         scenario.controller.ipd.torque_limit)
+                         scenario.controller.ipd.torque_limit, params_path)
     faults = [{"axis": f.axis, "sensor": f.sensor, "start": f.start,
                "end": f.end if f.end != float("inf") else None, "gain": f.gain,
                "offset": f.offset, "drift": f.drift} for f in scenario.faults]
@@ -103,14 +113,15 @@ def sim_metadata(scenario: Any, scenario_text: str, gains: Any, params: Any,
 
 
 def service_metadata(spec: Any, config_text: str, config_path: str, hardware: Any,
-                     bus: Mapping[str, Any] | None = None) -> dict[str, str]:
-    """For ``gimbal-rt run`` (``spec``: the service's CycleSpec)."""
-    from gimbal_rt.model import default_params
-
-    params = spec.params if spec.params is not None else default_params()
-    md = common_metadata("service", spec.name, spec.gains, params,
+                     bus: Mapping[str, Any] | None = None,
+                     params_path: str | None = None) -> dict[str, str]:
+    """For ``gimbal-rt run`` (``spec``: the service's CycleSpec, whose ``params`` is the model
+    the service decided)."""
+    if spec.params is None:
+        raise ValueError("service metadata: the spec carries no model (CycleSpec.params)")
+    md = common_metadata("service", spec.name, spec.gains, spec.params,
                          getattr(hardware, "torque_quantum", None),
-                         spec.controller.ipd.torque_limit)
+                         spec.controller.ipd.torque_limit, params_path)
     md.update({"service_toml": config_text, "service_path": config_path, "faults": "[]",
                "bus": json.dumps(dict(bus or {})), "clock": "realtime"})
     return md

@@ -24,8 +24,11 @@ stall: cause "loop: ..."): replayed and verified up to the cycle before, and sai
 
 Limits (refused with a message): a log that is not the first of a rotated series (the
 controller's state at its start is not in it), scenarios with ``[ftc] open_loop`` (the
-fault-free sensors they close the loop on are not logged), a log whose parameters hash differs
-from this build's. Must not change the log.
+fault-free sensors they close the loop on are not logged), a log whose controller's model
+cannot be rebuilt (:func:`model_from_log`: its ``params_toml`` missing, malformed or not of
+the logged ``params_hash``; a log without ``params_toml`` replays only if its hash is the
+shipped parameters'). The model and the gains are the log's own, never this build's defaults.
+Must not change the log.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from gimbal_rt.log import channels as ch
 from gimbal_rt.log.reader import LogData, LogError, read_log
 
 __all__ = ["ReplayHardware", "ReplayMismatch", "ReplayResult", "spec_from_log", "replay",
-           "gains_from_text"]
+           "gains_from_text", "model_from_log"]
 
 
 class ReplayMismatch(Exception):
@@ -238,19 +241,40 @@ def _metadata_toml(md: dict[str, Any], key: str, path: Any) -> dict[str, Any]:
         raise LogError(f"{path}: metadata {key} missing or malformed ({exc})") from None
 
 
-def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any]:
-    """(CycleSpec, controller or None) of the run ``log`` describes; ``gains_path``: other gains
-    (what-if). See the module docstring for what is refused."""
+def model_from_log(md: dict[str, Any], path: Any) -> Any:
+    """The controller's model a log ran with, rebuilt from its metadata: ``params_toml``
+    (checked against ``params_hash``); without it, the shipped parameters only if the logged
+    hash is theirs (logs made before the model was recorded). LogError naming the key else."""
     from gimbal_rt.model import default_params
+    from gimbal_rt.model.params import ParamsError, params_from_dict
 
+    want = md.get("params_hash")
+    text = md.get("params_toml")
+    if text is None:
+        shipped = default_params()
+        if want in (None, str(shipped.hash)):
+            return shipped
+        raise LogError(f"{path}: metadata has no params_toml; the controller's model "
+                       f"{want!r} (not the shipped parameters) cannot be rebuilt")
+    try:
+        params = params_from_dict(tomllib.loads(text), "params_toml")
+    except (tomllib.TOMLDecodeError, ParamsError) as exc:
+        raise LogError(f"{path}: metadata params_toml malformed ({exc})") from None
+    if want is not None and str(params.hash) != want:
+        raise LogError(f"{path}: metadata params_toml is model {params.hash!r}, not the logged "
+                       f"params_hash {want!r}")
+    return params
+
+
+def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any]:
+    """(CycleSpec, controller or None) of the run ``log`` describes, with the model and the
+    gains its metadata names; ``gains_path``: other gains (what-if, for the same model). See
+    the module docstring for what is refused."""
     md, path = log.metadata, log.path
     if md.get("file_index", "0") != "0":
         raise LogError(f"{path}: file {md['file_index']} of a rotated series; replay starts "
                        "from the series' first file (file_index 0)")
-    params = default_params()
-    if md.get("params_hash") not in (None, str(params.hash)):
-        raise LogError(f"{path}: logged with model parameters {md.get('params_hash')!r}, this "
-                       f"build has {params.hash!r}")
+    params = model_from_log(md, path)
     if gains_path is not None:
         from gimbal_rt.synthesis.gains import load_gains
 
@@ -279,7 +303,7 @@ def spec_from_log(log: LogData, gains_path: str | None = None) -> tuple[Any, Any
         data = _metadata_toml(md, "service_toml", path)
         src = md.get("service_path", "config")
         cfg = config_from_dict(data, src, Path(src).parent if src else None)
-        spec = build_spec(cfg, gains)
+        spec = build_spec(cfg, gains, params)
         return replace(spec, goals=tuple(_logged_requests(log))), None
     raise LogError(f"{path}: metadata kind {kind!r}: replay knows 'sim' and 'service' logs")
 

@@ -3,8 +3,9 @@
 Owns :func:`run_scenario_logged`: gimbal_rt.sim's own wiring (``sim_hardware`` for every bus,
 :class:`gimbal_rt.sim.runner.SimRunner`) with a :class:`McapSink` added to the cycle's sinks
 and to the hardware's ``frame_tap``, and the metadata to re-run the scenario (its TOML text,
-the gains as run, ``position_mode``). It imports gimbal_rt.sim (hence the emulated drives) only
-when called: it wires a simulation, as the ``sim`` command does. Must not hold cycle logic.
+the model and the gains as run, ``position_mode``). It imports gimbal_rt.sim (hence the
+emulated drives) only when called: it wires a simulation, as the ``sim`` command does. Must
+not hold cycle logic.
 """
 
 from __future__ import annotations
@@ -33,18 +34,15 @@ def run_scenario_logged(scenario: Any, bus: Any = "embedded", interface: str | N
                         channel: str | None = None, bitrate: int | None = None,
                         report: bool = False, hardware: Any = None, realtime: bool = False,
                         gains: Any = None, *, out: str | Path, record: bool = True,
-                        mode: str = "process", **kwargs: Any) -> Any:
+                        mode: str = "process", params: Any = None,
+                        params_path: str | None = None, **kwargs: Any) -> Any:
     """gimbal_rt.sim.runner.run_scenario with every cycle logged to ``out`` (the same
     arguments: every bus, "none" / "embedded" / "external", and mode "drive-pid", whose drives
-    take position targets); the SimResult's summary gains ``log`` (files, dropped)."""
-    from gimbal_rt.model import default_params
-    from gimbal_rt.sim.runner import (
-        SimRunner,
-        bus_kind,
-        plant_hash,
-        scenario_gains,
-        sim_hardware,
-    )
+    take position targets); the SimResult's summary gains ``log`` (files, dropped).
+    ``params`` / ``gains``: the controller's model and gains, as for SimRunner, which decides
+    them (None: the shipped ones); the metadata records what it decided, and
+    ``params_path`` (the file ``params`` came from)."""
+    from gimbal_rt.sim.runner import SimRunner, bus_kind, plant_hash, sim_hardware
 
     out = check_out(out)
     try:
@@ -52,26 +50,26 @@ def run_scenario_logged(scenario: Any, bus: Any = "embedded", interface: str | N
     except OSError as exc:
         raise ValueError(f"{scenario.source}: cannot read the scenario for the log's "
                          f"metadata ({exc.strerror or exc})") from None
-    params = default_params()
-    if gains is None:
-        gains = scenario_gains(scenario, params)
     b = bus_kind(bus)
     own = hardware is None
     hw = hardware if hardware is not None else sim_hardware(
-        scenario, bus, interface, channel, bitrate, report=report, realtime=realtime,
-        params=params)
+        scenario, bus, interface, channel, bitrate, report=report, realtime=realtime)
     try:
         where = (b if b != "external" and interface in (None, "virtual")
                  else f"{b} {interface}:{channel or ''}")
-        md = sim_metadata(scenario, text, gains, params, hw, where, realtime)
+        # the runner decides model and gains once; the metadata records what it decided
+        runner = SimRunner(scenario, gains=gains, params=params, record=record,
+                           realtime=realtime, hardware=hw, **kwargs)
+        md = sim_metadata(scenario, text, runner.gains, runner.params, hw, where, realtime,
+                          params_path if params is not None else None)
         md["position_mode"] = json.dumps(bool(getattr(hw, "position_mode", False)))
         md["plant_hash"] = plant_hash(scenario, hw) or ""
         sink = McapSink(out, metadata=md, lossless=not realtime, mode=mode)
+        runner.extra_sinks.append(sink)
         try:
             if hasattr(hw, "frame_tap"):
                 hw.frame_tap = sink.frame_tap
-            result = SimRunner(scenario, gains=gains, record=record, realtime=realtime,
-                               hardware=hw, sinks=[sink], **kwargs).run()
+            result = runner.run()
         finally:
             if hasattr(hw, "frame_tap"):
                 hw.frame_tap = None

@@ -57,7 +57,9 @@ class LogConfig:
     ``time_base_ns``: log time of cycle 0 (0 for a simulation; the service's start, Unix ns).
     ``rotate_bytes`` / ``rotate_s``: start a new file past this size / span of cycle time.
     ``idle``: the writer process runs SCHED_IDLE (false: normal scheduling, for a service that
-    keeps its cycle's CPU for itself, gimbal_rt.cycle.cpu.reserve_cpu)."""
+    keeps its cycle's CPU for itself, gimbal_rt.cycle.cpu.reserve_cpu).
+    ``first_index``: the index of the first file of a rotated series (a writer started after
+    one that died goes on with a new file, never over an old one)."""
 
     path: str
     metadata: Mapping[str, str] = field(default_factory=dict)
@@ -71,6 +73,7 @@ class LogConfig:
     rotate_bytes: int | None = None
     rotate_s: float | None = None
     idle: bool = True  # the writer process at SCHED_IDLE (see _child_main)
+    first_index: int = 0  # of a rotated series: where a restarted writer goes on (sink.py)
 
     def __post_init__(self) -> None:
         if self.compression not in ("zstd", "lz4", "none"):
@@ -82,6 +85,8 @@ class LogConfig:
             raise ValueError(f"log rotate_bytes: at least 65536, got {self.rotate_bytes}")
         if self.rotate_s is not None and self.rotate_s < 1.0:
             raise ValueError(f"log rotate_s: at least 1 s, got {self.rotate_s}")
+        if not isinstance(self.first_index, int) or self.first_index < 0:
+            raise ValueError(f"log first_index: an int >= 0, got {self.first_index!r}")
 
     @property
     def rotating(self) -> bool:
@@ -111,7 +116,7 @@ class McapFileWriter:
         self.messages = 0
         self.dropped_seen = 0
         self.unlogged = 0  # events written as a placeholder (see _write_item)
-        self._index = 0
+        self._index = cfg.first_index
         self._stream: IO[bytes] | None = None
         self._w: Writer | None = None
         self._start_k: int | None = None
@@ -295,13 +300,17 @@ def _write_item(w: McapFileWriter, item: Any) -> None:
 
 
 def serve(cfg: LogConfig, rows: RowRing, frames: RowRing, get_event: EventGet,
-          poll_s: float = 0.01, parent_pid: int | None = None) -> dict[str, Any]:
+          poll_s: float = 0.01, parent_pid: int | None = None,
+          handover: Callable[[], bool] | None = None) -> dict[str, Any]:
     """The writer's loop, until the producer's sentinel (``None`` from ``get_event``) and empty
     rings, or the parent process is gone (then what it handed over is still written).
 
     ``get_event()`` returns the next ``(k, t, kind, data)``, ``(METADATA_ITEM, {key: value})``
     (a metadata update, see :meth:`McapFileWriter.metadata`), ``None`` (the end), or raises
-    ``queue.Empty`` (nothing now). Returns statistics (files, messages, dropped)."""
+    ``queue.Empty`` (nothing now). ``handover()`` true: a new writer takes over the rings
+    (gimbal_rt.log.sink restarts one): stop taking rows at once, write the events still
+    coming until the end, finish the file (the rings have one consumer at a time).
+    Returns statistics (files, messages, dropped)."""
     import queue
 
     w = McapFileWriter(cfg)
@@ -319,6 +328,11 @@ def serve(cfg: LogConfig, rows: RowRing, frames: RowRing, get_event: EventGet,
                     done = True
                     break
                 _write_item(w, item)
+            if handover is not None and handover():  # the rings are the next writer's
+                if done:  # every event sent to us is in (stdin at EOF)
+                    break
+                time.sleep(poll_s)
+                continue
             r = rows.take()
             if len(r):
                 w.rows(r)
@@ -360,7 +374,9 @@ def _child_main() -> int:
     """``python -m gimbal_rt.log.writer``: the writer process of gimbal_rt.log.sink.McapSink.
 
     stdin: one pickled set-up tuple, then pickled events, EOF at the end (or when the parent
-    dies); stdout: JSON lines ``["ready", null]``, then ``["done", stats]`` or ``["error", why]``.
+    dies); stdout: JSON lines ``["ready", null]``, then ``["done", stats]`` or ``["error", why,
+    errno]`` (errno: the OSError's, else null; the sink does not restart a writer whose
+    errno says the disk is full, gimbal_rt.log.sink).
     """
     import signal
 
@@ -405,19 +421,24 @@ def _child_main() -> int:
         except (EOFError, OSError, pickle.UnpicklingError):
             events.put(None)  # the end, or the parent is gone
 
-    def answer(kind: str, value: Any) -> None:
+    def answer(kind: str, value: Any, *more: Any) -> None:
         try:
-            sys.stdout.write(json.dumps([kind, value]) + "\n")
+            sys.stdout.write(json.dumps([kind, value, *more]) + "\n")
             sys.stdout.flush()
         except OSError:  # the parent is gone (BrokenPipe): nobody to tell, the file is done
             pass
 
     threading.Thread(target=read_events, daemon=True).start()
+    # SIGUSR1: the sink hands the rings to a new writer (a restart): we stop taking rows
+    handover = threading.Event()
+    signal.signal(signal.SIGUSR1, lambda _s, _f: handover.set())
     try:
         answer("ready", None)
-        stats = serve(cfg, rows, frames, events.get_nowait, parent_pid=parent)
+        stats = serve(cfg, rows, frames, events.get_nowait, parent_pid=parent,
+                      handover=handover.is_set)
     except Exception as exc:
-        answer("error", f"{type(exc).__name__}: {exc}")
+        code = exc.errno if isinstance(exc, OSError) else None
+        answer("error", f"{type(exc).__name__}: {exc}", code)
         return 1
     finally:
         rows.release()

@@ -7,7 +7,8 @@ friction (an identified model), per axis ``viscous r_dot + (coulomb + (static - 
 exp(-(r_dot/stribeck_velocity)^2)) tanh(r_dot / v_eps)``: the sign smoothed over a small
 velocity band ``v_eps`` so that a reference at rest asks for no friction torque and one that
 passes through zero gets no torque step to chatter on. Must not decide whether it is used
-(that is the controller's configuration) and must not allocate on the cycle path:
+(that is the controller's configuration) nor which model it inverts (the caller's ``params``,
+no default), and must not allocate on the cycle path:
 :class:`FeedForward` evaluates the model's generated scalar code into a preallocated array.
 
 Why the model torque alone does not remove the lag (measured, Table 4.2 run: RMS pointing error
@@ -29,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from gimbal_rt.model import scalar as gen
 from gimbal_rt.model.dynamics import coefficients
-from gimbal_rt.model.params import GimbalParams, default_params
+from gimbal_rt.model.params import GimbalParams
 
 __all__ = ["FeedForward", "feedforward_torque", "V_EPS"]
 
@@ -42,8 +43,10 @@ class FeedForward:
     """tau_ff at a reference state; ``compute`` writes into ``out`` (3,) and allocates nothing
     beyond Python floats."""
 
-    def __init__(self, params: GimbalParams | None = None, v_eps: float = V_EPS) -> None:
-        p = params if params is not None else default_params()
+    def __init__(self, params: GimbalParams, v_eps: float = V_EPS) -> None:
+        """``params``: the controller's model, decided by the entry point (no default: a
+        feed-forward on another gimbal than the gains and the observers would mix two)."""
+        p = params
         if not (math.isfinite(v_eps) and v_eps > 0.0):
             raise ValueError(f"feed-forward v_eps: must be a finite number > 0 rad/s, got {v_eps}")
         self.params = p
@@ -87,8 +90,7 @@ class FeedForward:
         out[2] = t3
 
 
-def feedforward_torque(q: ArrayLike, qd: ArrayLike, qdd: ArrayLike,
-                       params: GimbalParams | None = None,
+def feedforward_torque(q: ArrayLike, qd: ArrayLike, qdd: ArrayLike, params: GimbalParams,
                        out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """:meth:`FeedForward.compute`, allocating (not for the cycle path)."""
     res = out if out is not None else np.zeros(3)

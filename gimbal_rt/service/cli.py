@@ -76,6 +76,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (overrides [zenoh] listen; repeat)")
     p.add_argument("--no-log", action="store_true", help="do not write MCAP logs")
+    p.add_argument("--log-dir", metavar="DIR",
+                   help="folder of the MCAP logs (overrides [log] directory)")
+    p.add_argument("--params", metavar="FILE",
+                   help="the controller's model: a parameter file (format of "
+                        "gimbal_rt/data/gimbal_params.toml; overrides [model] params)")
+    p.add_argument("--gains", metavar="FILE",
+                   help="gains file computed for that model (gimbal-rt synth; overrides "
+                        "[model] gains)")
     p.add_argument("--foxglove", nargs="?", const=FOXGLOVE_PORT, type=int, metavar="PORT",
                    help="serve live data to Foxglove on ws://127.0.0.1:PORT (loopback only; "
                         f"default port {FOXGLOVE_PORT})")
@@ -165,9 +173,17 @@ def run_service(args: argparse.Namespace) -> int:
     zenoh_config(cfg.zenoh)  # the file parsed, a placeholder refused: before anything starts
     if args.no_log:
         cfg = replace(cfg, log=replace(cfg.log, enabled=False))
+    if args.log_dir is not None:
+        if not args.log_dir:
+            raise ValueError("--log-dir: expected a folder, got ''")
+        # relative to where the command runs, as any path on a command line
+        cfg = replace(cfg, log=replace(cfg.log, directory=str(Path(args.log_dir).expanduser())))
     if args.foxglove is not None and not 0 <= args.foxglove <= 65535:
         raise ValueError(f"--foxglove {args.foxglove}: expected a port 0..65535")
-    return Service(cfg, foxglove=args.foxglove).run()
+    from gimbal_rt.service.spec import load_model
+
+    model = load_model(cfg, args.params, args.gains)  # bad file: one line, before any start
+    return Service(cfg, foxglove=args.foxglove, model=model).run()
 
 
 # ------------------------------------------------------------------------------- clients

@@ -17,10 +17,19 @@ Sections (all optional; the defaults are those of the shipped file):
   (gimbal_rt.service.zenoh_io.zenoh_config resolves what neither says);
 - ``[rates]``: ``state_hz`` (state publishing rate, default 50);
 - ``[limits]``: ``torque_limit`` (N m, one number or three);
-- ``[health]``: ``missed_tpdo`` (TPDO1 missing in a row before a stop, 3), ``overruns``
-  (cycles overrunning in a row before a stop, 3; 0: counted, never a stop),
-  ``heartbeat_factor`` (a heartbeat is lost after this many producer periods, 3);
-- ``[controller]``: ``mode`` (lpv | lpv-ftc), ``feedforward`` (true), ``gains`` (file);
+- ``[health]``: ``missed_tpdo`` (TPDO1 missing in a row before a stop, 20), ``overruns``
+  (cycles skipped by stalls in a row, before a stop, 20; late cycles that ran are counted,
+  never a stop; 0: counted, never a stop), ``heartbeat_factor`` (a heartbeat is lost after
+  this many producer periods, 3),
+  ``startup_grace_s`` (s of the first walk to OPERATION ENABLED in which TPDO1 runs are
+  tolerated, and after the first hold in which skipped cycles are only counted, 0.5);
+- ``[controller]``: ``mode`` (lpv | lpv-ftc), ``feedforward`` (true), ``gains`` (file: the old
+  name of ``[model] gains``, kept as an alias; both given: refused);
+- ``[model]``: what the controller believes, apart from the gimbal it drives: ``params`` (a
+  parameter file, gimbal_rt.model.load_params' format; default the shipped parameters),
+  ``gains`` (a gains file computed for that model; default the shipped gains for it). Both
+  are loaded and checked by :func:`load_config` (a bad file refused naming file and key);
+  ``gimbal-rt run --params / --gains`` override them (gimbal_rt.service.spec.load_model);
 - ``[planner]``: gimbal_rt.planner.PlannerConfig keys;
 - ``[log]``: ``enabled``, ``directory``, ``rotate_mb``, ``rotate_s``;
 - ``[realtime]``: ``priority`` (SCHED_FIFO 1..99, 0: none), ``cpu`` (the cycle's CPU, its
@@ -33,7 +42,8 @@ Sections (all optional; the defaults are those of the shipped file):
   that recurs every period and drifts towards them, e.g. a hypervisor's tick:
   gimbal_rt.cycle.phase.PhaseGuard; true);
 - ``[fieldbus]``: ``period`` (s between SYNCs), ``heartbeat_ms``, ``timeout``,
-  ``sync_watchdog`` (the drives fault when SYNCs stop: true), ``tpdo_timeout`` (s a cycle
+  ``sync_watchdog`` (the drives fault when SYNCs stop: true), ``sync_watchdog_periods``
+  (after this many periods without one, written to 0x2031: 50), ``tpdo_timeout`` (s a cycle
   waits for its TPDO1s; default half a period), ``rpdo_deadline_ms`` (the drives fault when
   their torque RPDOs stop for this long, 0: off; what keeps them safe if the service dies
   while the SYNC watchdog is off; at least 3 periods when on).
@@ -53,7 +63,8 @@ from gimbal_rt.model.params import read_toml
 from gimbal_rt.planner import PlannerConfig
 from protocol.bus import BusConfig, BusError
 
-__all__ = ["ServiceConfig", "ZenohSection", "HealthSection", "ControllerSection", "LogSection",
+__all__ = ["ServiceConfig", "ZenohSection", "HealthSection", "ControllerSection", "ModelSection",
+           "LogSection",
            "RealtimeSection", "FieldbusSection", "ConfigError", "load_config",
            "config_from_dict", "DEFAULT_LISTEN", "validate_id", "with_bus", "ZENOH_DEFAULTS",
            "zenoh_endpoints", "is_loopback", "PASSWORD_PLACEHOLDER", "SHIPPED_PASSWORDS",
@@ -135,9 +146,12 @@ def is_loopback(endpoint: str) -> bool:
 
 @dataclass(frozen=True)
 class HealthSection:
-    missed_tpdo: int = 3
-    overruns: int | None = 3  # None: overruns are counted, never a stop
+    """Timing limits in cycles a non-real-time host meets (docs/design.md "Health")."""
+
+    missed_tpdo: int = 20  # 20 ms bridged at 1 kHz: within the pointing budget
+    overruns: int | None = 20  # None: overruns are counted, never a stop
     heartbeat_factor: float = 3.0
+    startup_grace_s: float = 0.5  # TPDO1 runs tolerated during the first walk to enabled
 
 
 @dataclass(frozen=True)
@@ -145,6 +159,14 @@ class ControllerSection:
     mode: str = "lpv-ftc"
     feedforward: bool = True
     gains: str | None = None  # None: the shipped gains
+
+
+@dataclass(frozen=True)
+class ModelSection:
+    """``[model]``: the controller's model and gains files (absolute paths once loaded)."""
+
+    params: str | None = None  # None: the shipped parameters
+    gains: str | None = None  # None: the shipped gains for the model ([controller] gains too)
 
 
 @dataclass(frozen=True)
@@ -172,7 +194,8 @@ class FieldbusSection:
     period: float = 1e-3  # s between SYNCs (the cycle period)
     heartbeat_ms: int = 100  # drives' heartbeat producer time
     timeout: float = 0.5  # s, start-up waits (SDO answer, boot-up)
-    sync_watchdog: bool = True  # drives fault when SYNCs stop (0x2031, 1.5 periods)
+    sync_watchdog: bool = True  # drives fault when SYNCs stop (0x2031)
+    sync_watchdog_periods: float = 50.0  # periods without a SYNC before they do (0x2031 / 10)
     tpdo_timeout: float | None = None  # s a cycle waits for its TPDO1s (None: half a period)
     rpdo_deadline_ms: int = 0  # drives fault when RPDOs stop this long (0: off; 0x1400+n:05)
 
@@ -186,6 +209,7 @@ class ServiceConfig:
     torque_limit: tuple[float, float, float] = (FHA_MAX_TORQUE_NM,) * 3
     health: HealthSection = HealthSection()
     controller: ControllerSection = ControllerSection()
+    model: ModelSection = ModelSection()
     planner: PlannerConfig = PlannerConfig()
     log: LogSection = LogSection()
     realtime: RealtimeSection = RealtimeSection()
@@ -300,8 +324,8 @@ class _Ctx:
         return tuple(v)
 
 
-_TOP = ("id", "bus", "zenoh", "rates", "limits", "health", "controller", "planner", "log",
-        "realtime", "fieldbus")
+_TOP = ("id", "bus", "zenoh", "rates", "limits", "health", "controller", "model", "planner",
+        "log", "realtime", "fieldbus")
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "config",
@@ -359,11 +383,14 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
         lims = lims * 3
     torque_limit = (lims[0], lims[1], lims[2])
 
-    t = c.table(data, "health", ("missed_tpdo", "overruns", "heartbeat_factor"))
-    health = HealthSection(missed_tpdo=c.int_(t, "missed_tpdo", "health", 3, 1, 1000),
-                           overruns=c.int_(t, "overruns", "health", 3, 0, 1000) or None,
-                           heartbeat_factor=c.num(t, "heartbeat_factor", "health", 3.0, 1.5,
-                                                  100.0))
+    t = c.table(data, "health", ("missed_tpdo", "overruns", "heartbeat_factor",
+                                 "startup_grace_s"))
+    hd = HealthSection()
+    health = HealthSection(
+        missed_tpdo=c.int_(t, "missed_tpdo", "health", hd.missed_tpdo, 1, 1000),
+        overruns=c.int_(t, "overruns", "health", hd.overruns or 0, 0, 1000) or None,
+        heartbeat_factor=c.num(t, "heartbeat_factor", "health", 3.0, 1.5, 100.0),
+        startup_grace_s=c.num(t, "startup_grace_s", "health", hd.startup_grace_s, 0.0, 5.0))
 
     t = c.table(data, "controller", ("mode", "feedforward", "gains"))
     gains = c.path(t, "gains", "controller", None)
@@ -373,13 +400,27 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
         mode=c.string(t, "mode", "controller", "lpv-ftc", ("lpv", "lpv-ftc")) or "lpv-ftc",
         feedforward=c.flag(t, "feedforward", "controller", True), gains=gains)
 
+    t = c.table(data, "model", ("params", "gains"))
+    mparams = c.path(t, "params", "model", None)
+    mgains = c.path(t, "gains", "model", None)
+    # the files are read by load_config (check_model_files), not here: replay rebuilds a
+    # service log's model from its metadata, whether or not they still exist
+    if mgains is not None and gains is not None:  # one key, two names: never two gains
+        raise c.err("model.gains", "give either [model] gains or its old name [controller] "
+                                   "gains, not both")
+    model = ModelSection(params=mparams, gains=mgains if mgains is not None else gains)
+
     t = c.table(data, "fieldbus", ("period", "heartbeat_ms", "timeout", "sync_watchdog",
-                                   "tpdo_timeout", "rpdo_deadline_ms"))
+                                   "sync_watchdog_periods", "tpdo_timeout",
+                                   "rpdo_deadline_ms"))
     fieldbus = FieldbusSection(period=c.num(t, "period", "fieldbus", 1e-3, 2.5e-4, 0.1),
                                heartbeat_ms=c.int_(t, "heartbeat_ms", "fieldbus", 100, 10,
                                                    10_000),
                                timeout=c.num(t, "timeout", "fieldbus", 0.5, 0.01, 60.0),
                                sync_watchdog=c.flag(t, "sync_watchdog", "fieldbus", True),
+                               # 0x2031 is tenths of a period, 1..1000 (EDS)
+                               sync_watchdog_periods=c.num(t, "sync_watchdog_periods",
+                                                           "fieldbus", 50.0, 0.1, 100.0),
                                tpdo_timeout=None,
                                rpdo_deadline_ms=c.int_(t, "rpdo_deadline_ms", "fieldbus", 0,
                                                        0, 65535))
@@ -437,7 +478,8 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
 
     return ServiceConfig(id=gid, bus=bus, zenoh=zcfg, state_hz=state_hz,
                          torque_limit=torque_limit, health=health, controller=controller,
-                         planner=planner, log=log, realtime=realtime, fieldbus=fieldbus,
+                         model=model, planner=planner, log=log, realtime=realtime,
+                         fieldbus=fieldbus,
                          source=source, planner_table=planner_table)
 
 
@@ -447,4 +489,28 @@ def load_config(path: str | Path | None) -> ServiceConfig:
         return config_from_dict({}, "(defaults)")
     p = Path(path)
     data = read_toml(p, ConfigError)
-    return config_from_dict(data, str(path), p.resolve().parent)
+    cfg = config_from_dict(data, str(path), p.resolve().parent)
+    m = data.get("model", {})
+    check_model_files(cfg, "params" in m, "gains" in m)
+    return cfg
+
+
+def check_model_files(cfg: ServiceConfig, params: bool = True, gains: bool = True) -> None:
+    """Load ``[model] params`` (``params``) and ``[model] gains`` (``gains``, against that
+    model or the shipped one) to refuse a bad file now, as ``FILE: model.KEY: what``."""
+    from gimbal_rt.model.params import default_params, load_params
+
+    m = cfg.model
+    model = None
+    if m.params is not None and params:
+        try:
+            model = load_params(m.params)
+        except ValueError as exc:
+            raise ConfigError(f"{cfg.source}: model.params: {exc}") from None
+    if m.gains is not None and gains:
+        from gimbal_rt.synthesis.gains import load_gains
+
+        try:
+            load_gains(m.gains, model if model is not None else default_params())
+        except ValueError as exc:
+            raise ConfigError(f"{cfg.source}: model.gains: {exc}") from None

@@ -6,7 +6,9 @@ opened so far closed again): gains and log folder; the zenoh session (its endpoi
 use); the bus and the master's start-up (boot, scaling, PDOs, enable: gimbal_rt.fieldbus);
 the cycle (gimbal_rt.cycle) on :class:`~gimbal_rt.fieldbus.hardware.FieldbusHardware` with a
 real-time clock, in its own thread, holding the gimbal where it is (``q0`` None); the zenoh
-keys (gimbal_rt.service.zenoh_io); READY=1 to systemd once the drives are enabled.
+keys (gimbal_rt.service.zenoh_io); READY=1 to systemd once the drives are enabled, or once
+the first cycles ended in a fault (the walk to OPERATION ENABLED failed, a stop right after
+it): the service then stays up in fault and answering, as after any later fault.
 Then the main thread only waits: SIGTERM / SIGINT -> a controlled stop (the cycle's SHUTDOWN
 command: the reference decelerates to rest within the planner's limits, holds, then the drives'
 quick stop ramps and their holding brakes; at most STOP_WAIT s), the cycle's thread ends, the
@@ -43,13 +45,14 @@ from gimbal_rt.cycle.gate import HelperGate
 from gimbal_rt.cycle.inbox import GoalInbox, Ticket
 from gimbal_rt.cycle.spec import CycleSpec
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
+from gimbal_rt.log.sink import HelperWatch
 from gimbal_rt.service.config import (
     ServiceConfig,
     describe_endpoints,
     is_loopback,
     session_endpoints,
 )
-from gimbal_rt.service.spec import build_spec
+from gimbal_rt.service.spec import ServiceModel, build_spec, load_model
 from gimbal_rt.service.zenoh_io import (
     ECHO_MAX,
     EventSink,
@@ -221,10 +224,13 @@ class Service:
 
     def __init__(self, config: ServiceConfig, out: Callable[[str], None] | None = None,
                  err: Callable[[str], None] | None = None,
-                 foxglove: int | None = None) -> None:
+                 foxglove: int | None = None, model: ServiceModel | None = None) -> None:
         """``foxglove``: serve live data on ws://127.0.0.1:PORT (gimbal_rt.log.live; 0: any
-        free port), None: no server."""
+        free port), None: no server. ``model``: the controller's model and gains as the
+        command line decided them (gimbal_rt.service.spec.load_model; None: decided from
+        ``config`` there, at the start of :meth:`run`)."""
         self.config = config
+        self.model = model
         self.foxglove_port = foxglove
         self.foxglove: Any = None  # the FoxgloveSink
         self.foxglove_bound: int | None = None  # the port it serves on
@@ -236,6 +242,7 @@ class Service:
         self._timing_echo = TimingEcho(lambda line: self._out(line))  # at most a line a second
         self._closers: list[tuple[str, Callable[[], None]]] = []  # newest last
         self._cycle_error: BaseException | None = None
+        self._lost: str | None = None  # a zenoh helper failed for good (HelperWatch)
 
     # ------------------------------------------------------------------ helpers
     def _warn(self, msg: str) -> None:
@@ -249,6 +256,13 @@ class Service:
             self._timing_echo.offer(msg)
         elif msg.get("kind") not in _QUIET:
             self._out(format_event(msg))
+
+    def _helper_lost(self, name: str, error: str) -> None:
+        """A zenoh helper past its restart budget (any thread): the controlled stop, as for
+        SIGTERM, then exit 1 (nobody could command or watch the gimbal any more)."""
+        self._lost = name
+        self._signal = f"helper {name} failed: {error}"
+        self._stop.set()
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self._signal = signal.Signals(signum).name
@@ -288,12 +302,10 @@ class Service:
         cfg = self.config
         from gimbal_rt.fieldbus.master import Cia402Master, MasterConfig
         from gimbal_rt.notify import Notifier, Watchdog
-        from gimbal_rt.synthesis.gains import default_gains, load_gains
 
         # ---- what can be checked before anything is opened
-        gains = (load_gains(cfg.controller.gains) if cfg.controller.gains is not None
-                 else default_gains())
-        spec = build_spec(cfg, gains)
+        model = self.model if self.model is not None else load_model(cfg)
+        spec = build_spec(cfg, model.gains, model.params)
         if cfg.log.enabled:
             _check_folder(Path(cfg.log.directory))
         # ---- the cycle's CPU, its alone: every thread there is moves off it first, so that
@@ -327,6 +339,8 @@ class Service:
                             heartbeat_factor=cfg.health.heartbeat_factor,
                             max_missed=cfg.health.missed_tpdo, timeout=cfg.fieldbus.timeout,
                             sync_watchdog=cfg.fieldbus.sync_watchdog,
+                            sync_watchdog_periods=cfg.fieldbus.sync_watchdog_periods,
+                            enable_grace=cfg.health.startup_grace_s,
                             tpdo_timeout=cfg.fieldbus.tpdo_timeout,
                             rpdo_deadline_ms=cfg.fieldbus.rpdo_deadline_ms)
         master = Cia402Master(mcfg, report=self._out)
@@ -336,13 +350,21 @@ class Service:
         state_sink = StateSink(cfg.state_every)
         event_sink = EventSink()
         goal_wake = GoalWake()  # the goal parser, woken after the cycle's work
+        log_sink: Any = None
+
+        def helper_event(kind: str, data: dict[str, Any]) -> None:
+            # a helper's death or restart: published, printed, and logged (the log's own
+            # restart too: the queue outlives its writer)
+            event_sink.local(kind, data)
+            if log_sink is not None:
+                log_sink.log_event(kind, data)
+        watch = HelperWatch(helper_event)  # status "helpers"; budget: docs/design.md
         sinks: list[Any] = [state_sink, event_sink, goal_wake]
 
         def close_sinks() -> None:
             for sink in sinks:
                 sink.close()
         self._closing("sinks", close_sinks)
-        log_sink: Any = None
         if self.foxglove_port is not None:
             # before the drives: a port in use is one line, nothing moved
             from gimbal_rt.log.live import FoxgloveSink
@@ -363,8 +385,9 @@ class Service:
             log_sink = RotatingMcapSink(cfg.log.directory, prefix=f"gimbal-{cfg.id}",
                                         rotate_bytes=int(cfg.log.rotate_mb * 1e6),
                                         rotate_s=cfg.log.rotate_s, dt=cfg.fieldbus.period,
-                                        idle=not cpus.others,
-                                        metadata=_log_metadata(spec, cfg, hardware))
+                                        idle=not cpus.others, watch=watch,
+                                        metadata=_log_metadata(spec, cfg, hardware,
+                                                               model.params_path))
             sinks.append(log_sink)
             hardware.frame_tap = log_sink.frame_tap
         watchdog = Watchdog(notifier)
@@ -386,12 +409,13 @@ class Service:
         def status() -> dict[str, Any]:
             # the log's health beside the cycle's (gimbal_rt.log.sink.McapSink.health)
             log = log_sink.health() if log_sink is not None else {"state": "off"}
-            return {**cycle.status(), "log": log}
+            return {**cycle.status(), "log": log, "helpers": watch.snapshot()}
 
         self._closing("timing echo", self._timing_echo.close)  # after zenoh's last echo
         io = ZenohIO(session, cfg.id, inbox, status, state_sink, event_sink,
                      cfg.state_hz, context=context,
-                     echo=self._echo, echo_line=self._out, goals=goal_wake)
+                     echo=self._echo, echo_line=self._out, goals=goal_wake,
+                     watch=watch, on_lost=self._helper_lost)
         # The helper threads' bursts (a goal's events echoed, published, logged) keep out of
         # the cycle's wake-up (measured: without, a goal every 100 ms moved lateness p99 from
         # 23-26 to 33-38 us), and run SCHED_FIFO 1 when the cycle runs SCHED_FIFO: not
@@ -438,14 +462,17 @@ class Service:
         thread.start()
         self._closing("cycle", stop_cycle)
 
-        # ---- ready once the drives follow the torques
-        while not (started.is_set() and cycle.state.running):
+        # ---- ready once the drives follow the torques, or once the first cycles ended in a
+        # fault (the walk failed, a stop right after it): up in fault, answering, for
+        # fault_reset / enable; only a start-up that never reached the cycle ends the process
+        while not (started.is_set() and cycle.state.value != "booting"):
             if self._cycle_error is not None:
                 raise self._cycle_error
-            if cycle.state.value == "fault":  # the walk to OPERATION ENABLED failed
-                raise ValueError(cycle.cause or "enable: the drives did not enable")
             self._check_stop()
             time.sleep(0.005)
+        if not cycle.state.running:
+            self._warn(f"the drives did not come up: {cycle.cause or 'enable failed'}; "
+                       f"staying up in {cycle.state.value} (fault_reset or enable to retry)")
         if log_sink is not None:  # the quantum the controller got (gimbal_rt.log replay)
             log_sink.update_metadata(_log_start(hardware))
         state = cycle.status().get("state")
@@ -479,7 +506,7 @@ class Service:
         stop_cycle()
         timing = cycle.status().get("timing", {})
         self._out("timing: " + " ".join(f"{k}={v}" for k, v in timing.items()))
-        return 0
+        return 1 if self._lost is not None else 0  # a lost helper: systemd restarts us
 
 
 class _ServiceHardware(FieldbusHardware):
@@ -541,7 +568,8 @@ def _check_folder(path: Path) -> None:
         raise ValueError(f"log.directory {path}: cannot write ({exc.strerror or exc})") from None
 
 
-def _log_metadata(spec: CycleSpec, cfg: ServiceConfig, hardware: Any) -> dict[str, str]:
+def _log_metadata(spec: CycleSpec, cfg: ServiceConfig, hardware: Any,
+                  params_path: str | None = None) -> dict[str, str]:
     """What ``gimbal-rt replay`` rebuilds the run from (gimbal_rt.log.meta): the config file as
     run, the gains, hashes, versions. The torque quantum is not known yet (the drives' 0x6076
     is read at their start-up): :func:`_log_start` adds it once the cycle runs."""
@@ -553,7 +581,7 @@ def _log_metadata(spec: CycleSpec, cfg: ServiceConfig, hardware: Any) -> dict[st
     except OSError as exc:
         raise ValueError(f"{cfg.source}: cannot read the configuration for the log's "
                          f"metadata ({exc.strerror or exc})") from None
-    return service_metadata(spec, text, cfg.source, hardware, asdict(cfg.bus))
+    return service_metadata(spec, text, cfg.source, hardware, asdict(cfg.bus), params_path)
 
 
 def _log_start(hardware: _ServiceHardware) -> dict[str, str]:

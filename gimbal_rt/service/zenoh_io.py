@@ -46,7 +46,10 @@ Keys (``<p>`` = ``gimbal/<id>``):
 Threads: zenoh's own (callbacks: hand a query over, answer status; nothing that waits), one
 command worker (waits for tickets), one publisher (state and events), one goal parser. No input
 ends any of them: what raises on one item is caught there, counted (``input_errors``) and
-said (local event ``input_error``: thread, error, total), and the thread goes on. The cycle's
+said (local event ``input_error``: thread, error, total), and the thread goes on. A thread
+that ends all the same (an OSError of the stdout echo: not an input's fault) is watched
+(gimbal_rt.log.sink.HelperWatch): ``helper_failed``, a new thread on the same queue,
+``helper_restarted``; past the budget ``on_lost`` tells the service, which stops. The cycle's
 sinks only store a reference (state) or append to a bounded deque (events): O(1), no encoding.
 
 Under a goal flood: every event the cycle produced is published (the events deque bounded:
@@ -75,6 +78,7 @@ from gimbal_rt.cycle.gate import HelperGate
 from gimbal_rt.cycle.inbox import COMMANDS, Ticket
 from gimbal_rt.cycle.lifecycle import state_from_code
 from gimbal_rt.cycle.record import FIELDS
+from gimbal_rt.log.sink import HelperWatch
 from gimbal_rt.service.config import ZenohSection
 
 __all__ = ["COMMANDS", "ZenohIO", "StateSink", "EventSink", "open_session", "zenoh_config",
@@ -535,6 +539,10 @@ class ZenohIO:
     goal events at most ``ECHO_GOALS_PER_S`` per second); ``echo_line``: gets the one line per
     second that says how many goal events were not echoed (None: not said); ``goals``: the
     cycle's sink that wakes the goal parser (None: it polls on its own timer, GOAL_POLL_S).
+    ``watch``: the helpers' health (a thread that ends while the I/O runs, whatever the
+    exception, is reported there and a new one started on the same queue, within its budget;
+    None: a watch of its own); ``on_lost(name, error)``: a thread failed for good (the
+    service then stops, controlled: nobody could command or see the gimbal).
     """
 
     def __init__(self, session: zenoh.Session, gimbal_id: str, inbox: Inbox,
@@ -544,7 +552,8 @@ class ZenohIO:
                  reply_timeout: float = REPLY_TIMEOUT,
                  echo: Callable[[Mapping[str, Any]], None] | None = None,
                  echo_line: Callable[[str], None] | None = None,
-                 goals: GoalWake | None = None) -> None:
+                 goals: GoalWake | None = None, watch: HelperWatch | None = None,
+                 on_lost: Callable[[str, str], None] | None = None) -> None:
         self.session = session
         self.id = gimbal_id
         self.prefix = p = f"gimbal/{gimbal_id}"
@@ -589,14 +598,39 @@ class ZenohIO:
             session.declare_queryable(f"{p}/command", self._on_command),
             session.declare_queryable(f"{p}/status", self._on_status),
         ]
-        self._threads = [threading.Thread(target=self._command_worker, name="zenoh-commands",
-                                          daemon=True),
-                         threading.Thread(target=self._publisher, name="zenoh-publisher",
-                                          daemon=True),
-                         threading.Thread(target=self._goal_parser, name="zenoh-goals",
-                                          daemon=True)]
-        for t in self._threads:
-            t.start()
+        self.watch = watch if watch is not None else HelperWatch()
+        self._on_lost = on_lost
+        self.commands_busy = 0  # command queries answered busy: the worker's queue was full
+        self._threads: list[threading.Thread] = []  # the current one of each helper
+        for name, target in (("zenoh-commands", self._command_worker),
+                             ("zenoh-publisher", self._publisher),
+                             ("zenoh-goals", self._goal_parser)):
+            self.watch.start(name)
+            self._start(name, target)
+
+    def _start(self, name: str, target: Callable[[], None]) -> None:
+        t = threading.Thread(target=self._watched, args=(name, target), name=name, daemon=True)
+        self._threads = [*(o for o in self._threads if o.name != name), t]
+        t.start()
+
+    def _watched(self, name: str, target: Callable[[], None]) -> None:
+        """``target`` in its thread; its end while the I/O runs is a helper's death: said
+        (HelperWatch), then a new thread on the same queue, or, past the budget, ``on_lost``."""
+        try:
+            target()
+            why = "the thread returned while the service runs"
+        except BaseException as exc:  # noqa: BLE001 - whatever ends a helper is reported
+            why = _short(f"{type(exc).__name__}: {exc}")
+        if self._stop.is_set():
+            return  # closing: the end is expected
+        if self.watch.died(name, why):
+            self.watch.restarted(name)  # first: the new thread may die before we say it
+            self._start(name, target)
+        elif self._on_lost is not None:
+            try:
+                self._on_lost(name, why)
+            except Exception:  # the failure stays in the watch's status
+                pass
 
     def counts(self) -> dict[str, int]:
         """The counters of the zenoh side (status "zenoh")."""
@@ -651,6 +685,7 @@ class ZenohIO:
         try:
             self._queries.put_nowait(query)
         except queue.Full:
+            self.commands_busy += 1
             self._reply(query, {"ok": False, "error": "busy: too many commands waiting"})
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -723,7 +758,8 @@ class ZenohIO:
             if self.gate is not None:
                 self.gate.wait(self._events.pending() + 1)
             try:
-                for msg in self._events.drain():
+                batch = self._events.drain()
+                for i, msg in enumerate(batch):
                     try:
                         text = _safe_dumps(msg)
                     except Exception as exc:  # too deep, a type JSON cannot take: not ours
@@ -734,7 +770,10 @@ class ZenohIO:
                     if self._echo is not None:
                         try:
                             self._echo_limited(msg)
-                        except zenoh.ZError:
+                        except (zenoh.ZError, OSError):
+                            # stdout gone (BrokenPipe): not an input's fault; this thread
+                            # ends (watched: a new one), the rest of the batch is counted
+                            self._events.dropped += len(batch) - i - 1
                             raise
                         except Exception as exc:  # an echo that cannot format the event
                             self._input_error("zenoh-publisher", exc)
@@ -780,8 +819,11 @@ class ZenohIO:
         self._stop.set()
         self._events.wake.set()
         self._goal_wake.set()
-        self._queries.put(None)
-        for t in self._threads:
+        try:
+            self._queries.put(None, timeout=1.0)
+        except queue.Full:  # the worker is gone or stuck: its thread is a daemon
+            pass
+        for t in list(self._threads):
             t.join(timeout=1.0)
         try:
             for msg in self._events.drain():

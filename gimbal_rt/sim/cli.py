@@ -6,9 +6,11 @@ virtual bus (``--bus embedded``, the default), or on a real bus (``-i/-c``). Mus
 simulation logic.
 
 Everything a user can get wrong is checked before the bus is opened and the run starts: the
-options, that ``--summary`` can be written, the scenario, its gains file, the ``--plant`` file
-(the simulated gimbal, over the scenario's ``[plant]``; the controller's model stays the
-shipped parameters), and that the run's per-cycle record fits in the memory available.
+options, that ``--summary`` can be written, the scenario, the ``--plant`` file (the simulated
+gimbal, over the scenario's ``[plant]``), the controller's model and gains (``--params``, the
+model, default the shipped parameters; ``--gains`` over the scenario's ``[controller] gains``
+over the shipped gains for that model; decided here once and handed down), and that the
+run's per-cycle record fits in the memory available.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from gimbal_rt.model import GimbalParams
     from gimbal_rt.sim.scenario import Scenario
     from gimbal_rt.synthesis.gains import Gains
 
@@ -46,8 +49,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", metavar="FILE",
                    help="parameter file of the simulated gimbal (format of "
                         "gimbal_rt/data/gimbal_params.toml, with friction; over the scenario's "
-                        "[plant]); the controller's model stays the shipped one. Not with "
+                        "[plant]); the controller's model is --params. Not with "
                         "--bus external (there: drive-emulator --plant)")
+    p.add_argument("--params", metavar="FILE",
+                   help="the controller's model: a parameter file (same format) for the "
+                        "feed-forward, the gain schedule, the FTC observers and the log; "
+                        "default the shipped parameters, whatever the plant")
+    p.add_argument("--gains", metavar="FILE",
+                   help="gains file computed for that model (gimbal-rt synth --params); over "
+                        "the scenario's [controller] gains; default the shipped gains if "
+                        "computed for the model, else designed for it (seconds)")
     p.add_argument("--realtime", action="store_true",
                    help="pace the cycles to the wall clock instead of lockstep")
     p.set_defaults(func=run)
@@ -78,20 +89,40 @@ def _check_memory(scenario: Scenario) -> None:
                          f"{have / 1e9:.1f} GB of memory available")
 
 
-def _load_gains(scenario: Scenario) -> Gains | None:
-    """The scenario's gains file, loaded now (None: the shipped gains, chosen by the runner)."""
+def _load_model(path: str | None) -> GimbalParams:
+    """The controller's model: ``--params`` loaded now, else the shipped parameters."""
     from gimbal_rt.model import default_params
-    from gimbal_rt.synthesis.gains import load_gains
+    from gimbal_rt.model.params import load_params
 
-    path = scenario.gains_file
     if path is None:
-        return None
+        return default_params()
     try:
-        return load_gains(path, default_params())
+        return load_params(path)
+    except ValueError as exc:
+        raise ValueError(f"--params: {exc}") from None
+
+
+def _load_gains(scenario: Scenario, path: str | None, params: GimbalParams) -> Gains:
+    """The controller's gains for ``params``: ``--gains`` over the scenario's gains file over
+    the shipped gains (designed for ``params`` if they were not computed for it)."""
+    from gimbal_rt.synthesis.gains import default_gains, load_gains
+
+    if path is not None:
+        try:
+            return load_gains(path, params)
+        except ValueError as exc:
+            msg = str(exc)
+            raise ValueError(f"--gains: {msg if msg.startswith(path) else f'{path}: {msg}'}"
+                             ) from None
+    sp = scenario.gains_file
+    if sp is None:
+        return default_gains(params)
+    try:
+        return load_gains(sp, params)
     except ValueError as exc:
         msg = str(exc)
-        if not msg.startswith(str(path)):
-            msg = f"{path}: {msg}"
+        if not msg.startswith(str(sp)):
+            msg = f"{sp}: {msg}"
         raise ValueError(f"{scenario.source}: controller.gains: {msg}") from None
 
 
@@ -112,18 +143,20 @@ def run(args: argparse.Namespace) -> int:
 
         from gimbal_rt.log.simlog import check_out, run_scenario_logged
 
-        run_scenario = partial(run_scenario_logged, out=check_out(args.out))  # noqa: F811
+        run_scenario = partial(run_scenario_logged, out=check_out(args.out),  # noqa: F811
+                               params_path=args.params)
     if args.summary is not None:
         check_writable(args.summary, "--summary")
     scenario = with_plant(load_scenario(args.scenario), args.plant)
-    gains = _load_gains(scenario)
+    params = _load_model(args.params)
+    gains = _load_gains(scenario, args.gains, params)
     _check_memory(scenario)
     if args.bus == "external" and args.interface is None:
         raise ValueError("--bus external: give the bus the drives are on (-i IFACE -c CHAN)")
     # one entry for every bus (gimbal_rt.sim.runner.sim_hardware); -i/-c alone: embedded there
     result = run_scenario(scenario, bus=args.bus, interface=args.interface,
                           channel=args.channel, bitrate=args.bitrate, report=True,
-                          realtime=bool(args.realtime), gains=gains)
+                          realtime=bool(args.realtime), gains=gains, params=params)
     print(format_summary(result.summary))
     if args.summary is not None:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2,

@@ -14,8 +14,9 @@ tau_k acts over [t_{k+1}, t_{k+2}]). Scenario goals enter the cycle's inbox at t
 zenoh goals do in the service. Mode "drive-pid" runs on the hardware in position mode: the
 drives' own CSP cascades (drive_emulator.cascade, over the bus or busless) close the loop.
 The plant (``Scenario.plant``, from ``[plant] file`` or ``--plant``) is what the hardware
-simulates; the controller's model stays ``params`` (default: the shipped parameters); the
-summary records both hashes (``model_hash``, ``plant_hash``).
+simulates; the controller's model is ``SimRunner(params=...)`` (``--params``; default: the
+shipped parameters), decided once there with the gains and handed down; the summary records
+both hashes (``model_hash``, ``plant_hash``).
 Must not write files or log, and must not hold cycle logic.
 """
 
@@ -75,24 +76,19 @@ def _load_dict(load: Any) -> dict[str, Any] | None:
             "cyclic_worst_pct": 100 * load.cyclic_worst}
 
 
-def scenario_gains(scenario: Scenario, params: GimbalParams | None = None) -> Gains:
+def scenario_gains(scenario: Scenario, params: GimbalParams) -> Gains:
     """The gains a scenario names (``[controller] gains``, ``Scenario.gains_file``), else the
-    shipped ones."""
-    params = params if params is not None else default_params()
+    shipped ones, for the controller's model ``params``."""
     gp = scenario.gains_file
     return load_gains(gp, params) if gp is not None else default_gains(params)
 
 
-def spec_from_scenario(scenario: Scenario, gains: Gains | None = None,
-                       params: GimbalParams | None = None) -> CycleSpec:
+def spec_from_scenario(scenario: Scenario, gains: Gains, params: GimbalParams) -> CycleSpec:
     """The cycle a scenario describes: its controller, start pose and scripted reference
-    (setpoint steps, sines, goals at the cycle they are sent). ``gains``: None = the
-    scenario's (see :func:`scenario_gains`). A sim reports deadline misses but is not
-    stopped by them (``overrun_limit`` None)."""
+    (setpoint steps, sines, goals at the cycle they are sent), run with ``gains`` on the
+    controller's model ``params`` (both decided by the caller). A sim reports deadline misses
+    but is not stopped by them (``overrun_limit`` None)."""
     sc = scenario
-    params = params if params is not None else default_params()
-    if gains is None:
-        gains = scenario_gains(sc, params)
     return CycleSpec(
         gains=gains, controller=sc.controller, mode=sc.mode, feedforward=sc.feedforward,
         planner=dict(sc.planner) if sc.goals else None, q0=sc.q0, qd0=sc.qd0,
@@ -104,12 +100,11 @@ def spec_from_scenario(scenario: Scenario, gains: Gains | None = None,
         meta={"scenario": sc.source, "seed": sc.seed})
 
 
-def plant_params(scenario: Scenario, params: GimbalParams | None = None) -> GimbalParams:
-    """What the simulated gimbal is: the scenario's plant, else the model ``params`` (default:
-    the shipped parameters)."""
-    if scenario.plant is not None:
-        return scenario.plant
-    return params if params is not None else default_params()
+def plant_params(scenario: Scenario) -> GimbalParams:
+    """What the simulated gimbal is: the scenario's plant (``[plant] file`` / ``--plant``),
+    else the shipped parameters. Never the controller's model: a ``--params`` file changes
+    what the controller believes, not the gimbal it drives."""
+    return scenario.plant if scenario.plant is not None else default_params()
 
 
 def plant_hash(scenario: Scenario, hardware: Hardware) -> str | None:
@@ -137,8 +132,7 @@ def bus_kind(bus: Bus | bool) -> str:
 
 def sim_hardware(scenario: Scenario, bus: Bus | bool = "embedded", interface: str | None = None,
                  channel: str | None = None, bitrate: int | None = None,
-                 report: bool = False, realtime: bool = False,
-                 params: GimbalParams | None = None) -> Hardware:
+                 report: bool = False, realtime: bool = False) -> Hardware:
     """The hardware ``scenario`` runs on, up and enabled (the caller closes it):
 
     - ``"none"``: the busless model (gimbal_rt.sim.hardware.ModelHardware);
@@ -149,11 +143,11 @@ def sim_hardware(scenario: Scenario, bus: Bus | bool = "embedded", interface: st
 
     Mode "drive-pid": the drives in CSP (position targets, their own cascade); else CST.
     ``report``: print the master's start-up bus-load table. The simulated gimbal is
-    :func:`plant_params` (the scenario's plant, else ``params``); ``"external"``'s is the
-    drives' own.
+    :func:`plant_params` (the scenario's plant, else the shipped parameters); ``"external"``'s
+    is the drives' own.
     """
     b = bus_kind(bus)
-    plant = plant_params(scenario, params)
+    plant = plant_params(scenario)
     position = scenario.mode == "drive-pid"
     if b == "none":
         if interface not in (None, "virtual") or channel is not None:
@@ -174,8 +168,14 @@ class SimRunner:
 
     def __init__(self, scenario: Scenario, gains: Gains | None = None, record: bool = True,
                  hook: Hook | None = None, realtime: bool = False,
-                 hardware: Hardware | None = None, sinks: Iterable[Sink] = ()) -> None:
-        """``record``: keep every cycle's row (else only the running metrics, constant memory);
+                 hardware: Hardware | None = None, sinks: Iterable[Sink] = (),
+                 params: GimbalParams | None = None) -> None:
+        """``params``: the controller's model (feed-forward, gain schedule, FTC observers, the
+        log's model hash; None: the shipped parameters); ``gains``: the controller's gains
+        (None: the scenario's ``[controller] gains``, else the shipped gains, for ``params``).
+        Both are decided here once and handed down; the plant is the scenario's
+        (:func:`plant_params`), apart from the model.
+        ``record``: keep every cycle's row (else only the running metrics, constant memory);
         ``hook``: called with each row; ``realtime``: pace cycles to the wall clock
         (gimbal_rt.cycle.RealtimeClock; a cycle that ends after the next deadline counts as a
         deadline miss); ``hardware``: what the cycle reads and writes (default: the busless
@@ -183,15 +183,14 @@ class SimRunner:
         events (e.g. gimbal_rt.log's MCAP sink; their owner closes them)."""
         self.scenario = sc = scenario
         self.realtime = realtime
-        self.params = default_params()
+        self.params = params if params is not None else default_params()
         self.gains = gains if gains is not None else scenario_gains(sc, self.params)
         self.spec = spec_from_scenario(sc, self.gains, self.params)
         self.record = CycleRecord(sc.cycles) if record else None
         self.hook = hook
         self.extra_sinks = list(sinks)
         if hardware is None:
-            hardware = ModelHardware(sc, plant_params(sc, self.params),
-                                     position_mode=sc.mode == "drive-pid")
+            hardware = ModelHardware(sc, plant_params(sc), position_mode=sc.mode == "drive-pid")
         self.hardware = hardware
         self.sensors = getattr(hardware, "sensors", None)
         self.clock = (RealtimeClock(DT, cpu_dma_latency_us=0) if realtime  # as the service
@@ -241,7 +240,8 @@ def run_scenario(scenario: Scenario, bus: Bus | bool = "embedded", interface: st
     the hardware :func:`sim_hardware` opens for ``bus`` ("none", "embedded" (default),
     "external"; True / False: "embedded" / "none"), which is closed however the run ends.
 
-    ``kwargs`` go to :class:`SimRunner` (``gains``, ``record``, ``hook``, ``sinks``);
+    ``kwargs`` go to :class:`SimRunner` (``params``: the controller's model, ``gains``,
+    ``record``, ``hook``, ``sinks``);
     ``report``: print the master's start-up bus-load table.
     """
     own = hardware is None

@@ -130,9 +130,10 @@ def markdown_table(g: Gains) -> str:
 
 
 def main() -> int:
+    from gimbal_rt.model import default_params
     from gimbal_rt.synthesis.gains import default_gains
 
-    print(markdown_table(default_gains()))
+    print(markdown_table(default_gains(default_params())))
     return 0
 
 

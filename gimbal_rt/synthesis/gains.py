@@ -431,14 +431,15 @@ def save_gains(gains: Gains, path: str | Path) -> None:
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def _model_for(params: GimbalParams | None) -> Any:
-    from gimbal_rt.model import control_model, default_params
+def _model_for(params: GimbalParams) -> Any:
+    from gimbal_rt.model import control_model
 
-    return control_model(params if params is not None else default_params())
+    return control_model(params)
 
 
-def load_gains(path: str | Path, params: GimbalParams | None = None) -> Gains:
-    """Load a gains file for ``params`` (default: the shipped parameters).
+def load_gains(path: str | Path, params: GimbalParams) -> Gains:
+    """Load a gains file for the controller's model ``params`` (no default: the caller decides
+    the model, e.g. ``gimbal_rt.model.default_params()`` for the shipped one).
 
     Raises :class:`GainsError` naming the key if the file is malformed, and refuses a file whose
     ``params_hash`` is not the hash of ``params`` (gains computed for another model), or whose
@@ -447,7 +448,7 @@ def load_gains(path: str | Path, params: GimbalParams | None = None) -> Gains:
     return _from_data(read_toml(path, GainsError), params, str(path))
 
 
-def _from_data(data: dict[str, Any], params: GimbalParams | None, source: str) -> Gains:
+def _from_data(data: dict[str, Any], params: GimbalParams, source: str) -> Gains:
     cm = _model_for(params)
     want = str(cm.params_hash)
     got = data.get("params_hash")
@@ -466,9 +467,9 @@ def _from_data(data: dict[str, Any], params: GimbalParams | None, source: str) -
     return g
 
 
-def default_gains(params: GimbalParams | None = None) -> Gains:
-    """The shipped gains (gimbal_rt/data/gains.toml) if computed for ``params``, else a fresh
-    synthesis with the default spec (a few seconds)."""
+def default_gains(params: GimbalParams) -> Gains:
+    """The shipped gains (gimbal_rt/data/gains.toml) if computed for the model ``params``, else
+    a fresh synthesis for it with the default spec (a few seconds)."""
     cm = _model_for(params)
     want = str(cm.params_hash)
     try:

@@ -20,6 +20,7 @@ import numpy as np
 from budget import Load, check, median, percentile, time_calls
 
 from gimbal_rt.control.controller import ControllerConfig, GimbalController
+from gimbal_rt.model import default_params
 from gimbal_rt.sim.runner import SimRunner
 from gimbal_rt.sim.scenario import scenario_from_dict
 from gimbal_rt.synthesis.gains import default_gains
@@ -28,7 +29,8 @@ Vec3 = tuple[float, float, float]
 
 
 def _controller() -> GimbalController:
-    c = GimbalController(default_gains(), ControllerConfig(mode="lpv-ftc"))
+    c = GimbalController(default_gains(default_params()), ControllerConfig(mode="lpv-ftc"),
+                         params=default_params())
     c.reset((0.1, 0.2, 0.3))
     return c
 

@@ -10,10 +10,12 @@ of each column and of the ratios.
 "Declared": an estimator episode opened (``FaultRls.episodes``, the FTC's own "a residual says
 this sensor changed", which is what lets an estimate move) or any estimate off (1, 0).
 
-Asserted on every plant: with healthy sensors nothing is declared and FTC <= 1.3 x no FTC.
-NOT asserted (the scheme does not meet them yet, docs/ftc.md "Plants that are not the
-model"): with the faults, FTC <= 2 x the fault-free run and no FTC >= 5 x FTC; they are
-printed, with how many plants meet them.
+Asserted on every plant: with healthy sensors nothing is declared and FTC <= 1.3 x no FTC;
+with the faults, FTC <= no FTC (the run-away guard, FtcConfig.guard: an axis whose observer
+carried more model error than the guard while healthy falls back to its raw sensors).
+NOT asserted (the scheme does not meet them off the model, docs/ftc.md "Plants that are not
+the model"): with the faults, FTC <= 2 x the fault-free run and no FTC >= 5 x FTC; they are
+printed, with how many plants meet them, and the plants whose axes fell back.
 
 Cost: four 50 s runs per plant; 5 plants took 7.5 min on the shared 2-CPU VM, so the default 55
 take over an hour (``GIMBAL_FTC_BENCH_N=0``: the nominal model and the corners only).
@@ -50,7 +52,8 @@ def _scenario(run: str, plant: Plant) -> Scenario:
 
 
 def _one(args: tuple[Plant, str]) -> tuple[str, str, float, int, float]:
-    """(plant, run, RMS deg, episodes, largest |estimate - (1, 0)|)."""
+    """(plant, run, RMS deg, episodes (with the faults: axes fallen back), largest
+    |estimate - (1, 0)|)."""
     plant, run = args
     sc = _scenario(run, plant)
     runner = SimRunner(sc, record=False)
@@ -59,6 +62,8 @@ def _one(args: tuple[Plant, str]) -> tuple[str, str, float, int, float]:
     if ftc is None:
         return plant.name, run, rms, 0, 0.0
     ep = sum(a.est_q.episodes + a.est_qd.episodes for a in ftc.axes)
+    if "faults" in run:
+        ep = ftc.fallbacks  # with the faults: how many axes fell back to their raw sensors
     dev = max(max(abs(a.gamma_q - 1.0), abs(a.offset_q), abs(a.gamma_qd - 1.0),
                   abs(a.offset_qd)) for a in ftc.axes)
     return plant.name, run, rms, ep, dev
@@ -92,6 +97,12 @@ def test_ftc_on_the_plant_family() -> None:
     print(_stats("faults no FTC / FTC", noftc_ratio))
     print(f"faults: FTC <= 2 x fault-free on {sum(x <= 2.0 for x in fault_ratio)} of "
           f"{len(ps)}, no FTC >= 5 x FTC on {sum(x >= 5.0 for x in noftc_ratio)}")
+    fb = [p for p in names if res[(p, "table-4-2-faults-ftc")][1]]
+    print(f"faults: axes fell back to the raw sensors on {len(fb)} of {len(ps)}: {fb}")
+    for p in names:
+        ftc_rms = res[(p, "table-4-2-faults-ftc")][0]
+        noftc_rms = res[(p, "table-4-2-faults-noftc")][0]
+        assert ftc_rms <= noftc_rms * (1.0 + 1e-9), (p, ftc_rms, noftc_rms)
     for p, hr in zip(names, healthy_ratio, strict=True):
         _, ep, dev = res[(p, "table-4-2-ftc")]
         assert ep == 0 and dev == 0.0, (p, ep, dev)

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from budget import Load, check, median, time_calls
 
+from gimbal_rt.model import default_params
 from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig, validate_goal
 
 SAMPLE_US = 5.0
@@ -77,7 +78,7 @@ def test_validate_and_plan_at_rest() -> None:
 
 
 def test_feedforward() -> None:
-    ff = FeedForward()
+    ff = FeedForward(default_params())
     q, qd, qdd, out = np.array([0.3, -0.4, 0.1]), np.full(3, 0.2), np.full(3, 0.5), np.zeros(3)
     load = Load()
     us = time_calls(ff.compute, [(q, qd, qdd, out)] * 20000, load)

@@ -65,11 +65,17 @@ def driver_result(driver: str, out: Path, timeout: float = 120,
 
 
 def relaxed_service_toml(gimbal_id: str, port: int, logs: Path, extra: str = "") -> str:
-    """The service config of the end-to-end tests on udp_multicast in a user namespace: no
-    SCHED_FIFO there on a shared 2-core VM, so the loop and the emulator stall for
-    milliseconds now and then; only the emulator's death may stop the gimbal (50 TPDO1
-    missing in a row), overruns are counted, never a stop, the drives' SYNC watchdog off.
-    ``extra``: more TOML, appended."""
+    """The service config of the end-to-end tests on udp_multicast in a user namespace, with
+    the health limits relaxed to this rig's floor: no SCHED_FIFO there, and the emulated
+    drives (python-can's udp_multicast, 0.7-1 ms of CPU per SYNC here) share the VM's two CPUs
+    with the service, so the drives' answers come late and whole runs of cycles are skipped
+    (lateness p50 0.2-1 ms, 20-cycle runs of stalls within a second of holding, measured with
+    the shipped limits). Only the emulator's death may stop the gimbal (80 TPDO1 missing in a
+    row: a TPDO1 answering an earlier SYNC counts as missing, gimbal_rt.fieldbus.master);
+    skipped cycles are counted, never a stop; the drives' SYNC watchdog off. What the
+    shipped limits (deploy/gimbal-rt.toml) do is tested where a test sets them: the stall
+    rule in tests/test_cycle.py, the TPDO1 one in tests/test_master_health.py, the watchdog's
+    reaching the drives in tests/test_defaults_run.py. ``extra``: more TOML, appended."""
     return textwrap.dedent(f"""
         id = "{gimbal_id}"
         [bus]
@@ -82,7 +88,7 @@ def relaxed_service_toml(gimbal_id: str, port: int, logs: Path, extra: str = "")
         priority = 80
         cpu = "last"
         [health]
-        missed_tpdo = 50
+        missed_tpdo = 80
         overruns = 0
         [fieldbus]
         sync_watchdog = false
