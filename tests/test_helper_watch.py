@@ -18,7 +18,6 @@ import json
 import os
 import signal
 import sys
-import textwrap
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +35,7 @@ from gimbal_rt.log.sink import HelperWatch, RotatingMcapSink
 from gimbal_rt.service.config import ZenohSection
 from gimbal_rt.service.zenoh_io import EventSink, StateSink, ZenohIO, open_session, zenoh_config
 
+from helpers.inproc import drives_beside
 from helpers.net import free_port, query, zenoh_client
 
 DEADLINE_S = 60.0  # a death seen and a new helper running (a writer process starts in
@@ -334,38 +334,14 @@ def child(work: Path, zport: int) -> int:
     """The service of tests/test_log_survival.py with two hooks: a file ``echo-raise`` makes
     its stdout echo raise BrokenPipeError once (on the publisher's thread); ``break-pipe``
     breaks the pipe its log's forwarder writes to."""
-    import can
-
-    from drive_emulator.emulator import DriveEmulator, EmulatorConfig
-    from gimbal_rt.service.config import load_config
     from gimbal_rt.service.service import Service
 
-    cfg_path = work / "svc.toml"
-    cfg_path.write_text(textwrap.dedent(f"""
-        id = "sv"
-        [bus]
-        interface = "virtual"
-        channel = "helpers-{os.getpid()}"
-        [zenoh]
-        listen = ["tcp/127.0.0.1:{zport}"]
-        [log]
-        directory = "{work / 'logs'}"
-        [realtime]
-        priority = 0
-        lock_memory = false
-        [health]
-        missed_tpdo = 1000
-        overruns = 0
-        heartbeat_factor = 100.0
-        [fieldbus]
-        sync_watchdog = false
-    """))
-    cfg = load_config(str(cfg_path))
-    drive_bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
-    emu = DriveEmulator(drive_bus, EmulatorConfig(q0=(0.1, -0.05, 0.2)))
-    stop = threading.Event()
-    t = threading.Thread(target=emu.serve, args=(stop,), daemon=True)
-    t.start()
+    with drives_beside(work, zport, "sv", "helpers") as drives:
+        return _serve(work, drives.cfg, drives.stop, Service)
+
+
+def _serve(work: Path, cfg: Any, stop: threading.Event, service: Any) -> int:
+    """The service with the test hooks (see :func:`child`) until it ends."""
     lock = threading.Lock()
 
     def out(s: str) -> None:
@@ -398,12 +374,7 @@ def child(work: Path, zport: int) -> int:
         init(self, *a, **kw)
     RotatingMcapSink.__init__ = remember  # type: ignore[method-assign]
     threading.Thread(target=breaker, daemon=True).start()
-    try:
-        return Service(cfg, out=out).run()
-    finally:
-        stop.set()
-        t.join(5)
-        drive_bus.shutdown()
+    return int(service(cfg, out=out).run())
 
 
 def test_each_helper_of_the_service_killed_is_an_event_a_restart_and_counted(

@@ -25,8 +25,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -36,6 +34,7 @@ from mcap.reader import make_reader
 
 from gimbal_rt.cli import main
 
+from helpers.inproc import drives_beside
 from helpers.logs import copy_log_with_change
 from helpers.net import free_port, query, zenoh_client
 from helpers.procs import LineReader
@@ -62,45 +61,11 @@ def _listening(port: int) -> list[str]:
 # ------------------------------------------------------------------ the child (the service)
 def child(work: Path, zport: int) -> int:
     """The service on a virtual bus with the emulated drives beside it (see the docstring)."""
-    import can
-
-    from drive_emulator.emulator import DriveEmulator, EmulatorConfig
-    from gimbal_rt.service.config import load_config
     from gimbal_rt.service.service import Service
 
-    cfg_path = work / "svc.toml"
-    cfg_path.write_text(textwrap.dedent(f"""
-        id = "rp"
-        [bus]
-        interface = "virtual"
-        channel = "replay-run-{os.getpid()}"
-        [zenoh]
-        listen = ["tcp/127.0.0.1:{zport}"]
-        [log]
-        directory = "{work / 'logs'}"
-        [realtime]
-        priority = 0
-        lock_memory = false
-        [health]
-        missed_tpdo = 1000
-        overruns = 0
-        heartbeat_factor = 100.0
-        [fieldbus]
-        sync_watchdog = false
-    """))
-    cfg = load_config(str(cfg_path))
-    drive_bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
-    emu = DriveEmulator(drive_bus, EmulatorConfig(q0=(0.1, -0.05, 0.2)))
-    stop = threading.Event()
-    t = threading.Thread(target=emu.serve, args=(stop,), daemon=True)
-    t.start()
-    svc = Service(cfg, foxglove=0)
-    try:
+    with drives_beside(work, zport, "rp", "replay-run") as drives:
+        svc = Service(drives.cfg, foxglove=0)
         code = svc.run()
-    finally:
-        stop.set()
-        t.join(5)
-        drive_bus.shutdown()
     port = svc.foxglove_bound
     end = time.monotonic() + 10  # the server's task ends shortly after its stop()
     while port is not None and _listening(port) and time.monotonic() < end:

@@ -26,7 +26,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ from mcap.reader import make_reader
 
 from gimbal_rt.cli import main
 
+from helpers.inproc import drives_beside
 from helpers.net import free_port, query, zenoh_client
 from helpers.netns import unshare_works
 
@@ -49,46 +49,12 @@ FILL_TRIGGER = "fill-now"
 def child(work: Path, zport: int, fill: bool) -> int:
     """The service with its drives (see the docstring); ``fill``: once ``work/fill-now``
     exists, fill the log's file system, then print ``child: filled <monotonic time>``."""
-    import can
-
-    from drive_emulator.emulator import DriveEmulator, EmulatorConfig
-    from gimbal_rt.service.config import load_config
     from gimbal_rt.service.service import Service
 
-    cfg_path = work / "svc.toml"
-    cfg_path.write_text(textwrap.dedent(f"""
-        id = "sv"
-        [bus]
-        interface = "virtual"
-        channel = "survival-{os.getpid()}"
-        [zenoh]
-        listen = ["tcp/127.0.0.1:{zport}"]
-        [log]
-        directory = "{work / 'logs'}"
-        [realtime]
-        priority = 0
-        lock_memory = false
-        [health]
-        missed_tpdo = 1000
-        overruns = 0
-        heartbeat_factor = 100.0
-        [fieldbus]
-        sync_watchdog = false
-    """))
-    cfg = load_config(str(cfg_path))
-    drive_bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
-    emu = DriveEmulator(drive_bus, EmulatorConfig(q0=(0.1, -0.05, 0.2)))
-    stop = threading.Event()
-    t = threading.Thread(target=emu.serve, args=(stop,), daemon=True)
-    t.start()
-    if fill:
-        threading.Thread(target=_fill, args=(work,), daemon=True).start()
-    try:
-        return Service(cfg).run()
-    finally:
-        stop.set()
-        t.join(5)
-        drive_bus.shutdown()
+    with drives_beside(work, zport, "sv", "survival") as drives:
+        if fill:
+            threading.Thread(target=_fill, args=(work,), daemon=True).start()
+        return Service(drives.cfg).run()
 
 
 def _fill(work: Path) -> None:
