@@ -282,9 +282,16 @@ def _drain(inbox: GoalInbox) -> list[Any]:
 
 
 def test_goal_puts_are_parsed_off_the_cycle_within_the_limits(io: _Io) -> None:
-    io.client.put("gimbal/pl/goal", json.dumps({**GOAL, "id": "ok"}))
-    io.client.put("gimbal/pl/goal", b"[" + b"0," * 50_000 + b"0]")  # 100 KB
-    io.client.put("gimbal/pl/goal", json.dumps({**GOAL, "id": "y" * 65}))
+    import zenoh
+
+    # blocking puts: zenoh's default drops a put its sender's queue has no room for (a 100 KB
+    # one's fragments), which would be the client's loss, not a refusal of the service's
+    block = zenoh.CongestionControl.BLOCK
+    io.client.put("gimbal/pl/goal", json.dumps({**GOAL, "id": "ok"}), congestion_control=block)
+    io.client.put("gimbal/pl/goal", b"[" + b"0," * 50_000 + b"0]",  # 100 KB
+                  congestion_control=block)
+    io.client.put("gimbal/pl/goal", json.dumps({**GOAL, "id": "y" * 65}),
+                  congestion_control=block)
     assert _until(lambda: io.io.goal_puts == 3)
     got = _drain(io.inbox)
     assert got[0] == {**GOAL, "id": "ok"}
