@@ -350,9 +350,8 @@ class RealtimeClock:
         mono = time.monotonic_ns
         wake = target - self.spin_ns
         now = mono()
-        if wake - now > GC_SLACK_NS or gc.get_count()[0] > GC_FORCE:
-            self._collect()
-            now = mono()
+        if (wake - now > GC_SLACK_NS or gc.get_count()[0] > GC_FORCE) and self._collect():
+            now = mono()  # only a collection that ran took time
         if wake > now:
             fn = self._sleep_abs
             if fn is not None:
@@ -391,11 +390,12 @@ class RealtimeClock:
             self.stalled = 0
         return late * 1e-9
 
-    def _collect(self) -> None:
-        """The collection CPython would make now, if one is due (module docstring)."""
+    def _collect(self) -> bool:
+        """The collection CPython would make now, if one is due (module docstring); whether
+        one ran."""
         young, mid, old = gc.get_count()
         if young < GC_YOUNG:
-            return
+            return False
         gen = 2 if old >= GC_OLDER else 1 if mid >= GC_OLDER else 0
         t0 = time.monotonic_ns()
         self.gc_found += gc.collect(gen)
@@ -403,6 +403,7 @@ class RealtimeClock:
         self.gc_runs[gen] += 1
         if took > self.gc_max_ns:
             self.gc_max_ns = took
+        return True
 
 
 def _why(exc: BaseException) -> str:
