@@ -33,13 +33,56 @@ A hardware without ``position_mode`` takes torques only.
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Hardware"]
+__all__ = ["Cause", "CauseKind", "Hardware"]
+
+
+class CauseKind(enum.Enum):
+    """What stopped the gimbal: the kinds a status, an event and a test read without parsing."""
+
+    BUS_SEND = "bus_send"            # the bus refused a frame (interface down, buffer full)
+    EMCY = "emcy"                    # a drive's emergency message (``code``: its error code)
+    BOOT_UP = "boot_up"              # a drive restarted (boot-up heartbeat seen)
+    LEFT_ENABLED = "left_enabled"    # a drive left OPERATION ENABLED on its own
+    ENABLE_FAILED = "enable_failed"  # the walk to OPERATION ENABLED did not end there
+    TPDO_MISSING = "tpdo_missing"    # ``count`` TPDO1s missing in a row
+    HEARTBEAT_LOST = "heartbeat_lost"  # no heartbeat within the consumer time
+    LOOP_STALLED = "loop_stalled"    # the cycle itself skipped ``count`` cycles in a row
+    LOOP_ERROR = "loop_error"        # an exception in the cycle
+    OPERATOR = "operator"            # a stop asked for (command, signal)
+    OTHER = "other"                  # anything else, said in ``text``
+
+
+@dataclass(frozen=True, slots=True)
+class Cause:
+    """A stop's cause: its kind and node for programs, ``text`` (``str()``) for people."""
+
+    kind: CauseKind
+    text: str
+    node: int | None = None  # the CANopen node, None when not one drive's
+    code: int | None = None  # EMCY error code
+    count: int | None = None  # frames or cycles, for TPDO_MISSING / LOOP_STALLED
+
+    def __str__(self) -> str:
+        return self.text
+
+    def fields(self) -> dict[str, object]:
+        """The cause as an event's / status' fields (``cause`` stays the text)."""
+        out: dict[str, object] = {"cause": self.text, "cause_kind": self.kind.value}
+        if self.node is not None:
+            out["node"] = self.node
+        if self.code is not None:
+            out["code"] = self.code
+        if self.count is not None:
+            out["count"] = self.count
+        return out
 
 
 class Hardware(Protocol):
@@ -68,10 +111,10 @@ class Hardware(Protocol):
         """True (q1, q2, q3, qd1, qd2, qd3) at the last SYNC where the hardware is simulated,
         else None."""
 
-    def health(self) -> str | None:
-        """None while all is well, else the cause of a stop naming node and reason
-        ("node 2: EMCY 0x4310 ...", "node 1: heartbeat lost", "node 3: 3 TPDO1 missing in a
-        row"). Cheap: called every cycle."""
+    def health(self) -> Cause | None:
+        """None while all is well, else the cause of a stop: its kind, node and a text naming
+        both ("node 2: EMCY 0x4310 ...", "node 1: heartbeat lost", "node 3: 3 TPDO1 missing
+        in a row"). Cheap: called every cycle (the same object while the cause stands)."""
 
     def quick_stop(self) -> None:
         """Request a CiA-402 quick stop on every axis, then disabled (non-blocking; carried by
