@@ -33,6 +33,9 @@ chromium:
 	    echo "make: chromium missing and not root: sudo apt-get install -y chromium"; \
 	  fi; }
 
+# GIMBAL_BENCH_REGRESSION=spin|no_fifo|gil_5ms|guard_off|tpdo_short puts a known regression back
+# in the service benchmark's harness (tests/bench/regression.py), GIMBAL_BENCH_PARTS=main,...
+# runs only some of its parts: to see a timing budget fail.
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s tests/bench --benchmark-columns=min,median,mean,max,rounds
 

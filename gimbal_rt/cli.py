@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "gimbal_rt.model.openloop",
     "gimbal_rt.model.family",
     "gimbal_rt.identify.cli",
+    "gimbal_rt.identify.commission",
     "gimbal_rt.demo",
     "gimbal_rt.service.cli",
     "gimbal_rt.log.cli",

@@ -16,19 +16,25 @@ measurement arrived (the cycle bridges a stale one); ``health()`` names the caus
 hardware progresses with each read/write; ``enabled`` says when the drives follow torques
 again. Every call here is cheap: the cycle makes them every cycle.
 
-Optional, any hardware: ``idle()``, called by the cycle once its row is out and before it
-waits for the next deadline: bounded work that need not be on the timed path (the fieldbus
-books the frames that came in since ``write``, such as the bus's echo of the frames it just
-sent, so that the next ``read`` sends its SYNC without first reading them). It never waits.
+Every member below is part of the protocol (the cycle calls each one directly, so mypy checks
+every implementation); where a hardware has nothing to say, its trivial answer is given:
 
-Optional, simulation only: ``q_clean`` / ``qd_clean`` (the fault-free sensors, for the FTC's
-open-loop estimation test) and ``sensors`` (the sensor model, for the summary).
-
-Optional, the drives' own cascade (mode "drive-pid", CiA-402 CSP): ``position_mode`` True,
-``write_positions(q_ref)`` instead of ``write(tau)`` (the targets act from the next SYNC on,
-where each drive closes its position/velocity cascade on its own sensors), and ``tau_actual``
-(N m per axis, updated in place: the torque the drives report applying since the last SYNC).
-A hardware without ``position_mode`` takes torques only.
+- ``idle()``, called by the cycle once its row is out and before it waits for the next
+  deadline: bounded work that need not be on the timed path (the fieldbus books the frames
+  that came in since ``write``, such as the bus's echo of the frames it just sent, so that the
+  next ``read`` sends its SYNC without first reading them). It never waits. Else: nothing.
+- ``bus_counts()`` / ``bus_report()``: frames that cannot be the drives' (a fieldbus), for the
+  status and the ``bus_spoof`` events. Else: None / [].
+- ``enable_error`` (why the last ``enable`` failed at once, else None) and ``disabled`` (every
+  power stage off: the quick stop's ramps ended; a hardware without ramps: not ``enabled``).
+- ``q_clean`` / ``qd_clean``: the fault-free sensors (simulation only, for the FTC's open-loop
+  estimation test), else None; ``sensors`` (the sensor model, for the summary) stays optional.
+- The drives' own cascade (mode "drive-pid", CiA-402 CSP): ``position_mode`` True,
+  ``write_positions(q_ref)`` instead of ``write(tau)`` (the targets act from the next SYNC on,
+  where each drive closes its position/velocity cascade on its own sensors), and
+  ``tau_actual`` (N m per axis, updated in place: the torque the drives report applying since
+  the last SYNC). A hardware with ``position_mode`` False takes torques only (its
+  ``write_positions`` raises).
 """
 
 from __future__ import annotations
@@ -41,7 +47,11 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Cause", "CauseKind", "Hardware"]
+__all__ = ["BusReport", "Cause", "CauseKind", "Hardware"]
+
+#: (what, node, count since the last report, total): one kind of frame that cannot be the
+#: drives' (gimbal_rt.fieldbus), as ``Hardware.bus_report`` lists them.
+BusReport = tuple[str, int | None, int, int]
 
 
 class CauseKind(enum.Enum):
@@ -129,3 +139,39 @@ class Hardware(Protocol):
 
     def close(self) -> None:
         """Release the hardware (zero torque, drives disabled where there are drives)."""
+
+    def idle(self) -> None:
+        """Between cycles (after the row, before the next wait): bounded, never waits."""
+
+    def bus_counts(self) -> dict[str, object] | None:
+        """Frames that could not be the drives', for the status; None without a bus."""
+
+    def bus_report(self) -> list[BusReport]:
+        """Those counted since the last call (the cycle asks once a second at most)."""
+
+    @property
+    def enable_error(self) -> str | None:
+        """Why the last ``enable`` failed at once (re-configuring a drive), else None."""
+
+    @property
+    def disabled(self) -> bool:
+        """Every drive's power stage off (the quick stop's ramps ended)."""
+
+    @property
+    def q_clean(self) -> Sequence[float] | None:
+        """The fault-free joint angles (simulation only), else None."""
+
+    @property
+    def qd_clean(self) -> Sequence[float] | None:
+        """The fault-free joint rates (simulation only), else None."""
+
+    @property
+    def position_mode(self) -> bool:
+        """True: the drives' cascades take ``write_positions`` (CSP), not ``write``."""
+
+    @property
+    def tau_actual(self) -> Sequence[float]:
+        """N m per axis the drives report applying (updated in place; position mode)."""
+
+    def write_positions(self, q_ref: Sequence[float] | NDArray[np.float64]) -> None:
+        """Position targets (rad, CSP) acting from the next SYNC on (``position_mode`` only)."""

@@ -142,7 +142,7 @@ def test_a_boot_up_taken_for_a_restart_is_recovered_by_fault_reset() -> None:
         spoof.send(_frame(0x702, b"\x00"))
         c.run(400)
         assert c.state is State.FAULT
-        assert c.cause == "node 2: boot-up seen (the drive restarted)"
+        assert str(c.cause) == "node 2: boot-up seen (the drive restarted)"
         assert hw.emulator.nodes[2].nmt == NmtState.OPERATIONAL  # it never restarted
         ticket = Ticket()
         c.inbox.put({"command": "fault_reset"}, ticket)
@@ -380,7 +380,9 @@ while True:
     m.book_pending()
     k += 1
     if k == 500:
-        print("READY " + json.dumps([m.bus_counts(), m.health(), m.enabled]), flush=True)
+        cause = m.health()
+        print("READY " + json.dumps([m.bus_counts(), cause and cause.fields(), m.enabled]),
+              flush=True)
     left = t0 + k * 1e-3 - time.monotonic()
     if left > 0:
         time.sleep(left)

@@ -22,6 +22,7 @@ from gimbal_rt.cycle import (
     COLUMNS,
     FIELDS,
     NCOL,
+    CallbackSink,
     Cycle,
     CycleRecord,
     EventList,
@@ -36,7 +37,9 @@ from gimbal_rt.cycle import (
     state_from_code,
 )
 from gimbal_rt.cycle.phase import PhaseGuard
+from gimbal_rt.cycle.record import row_builder
 from gimbal_rt.cycle.timing import HIST_BINS_US
+from gimbal_rt.hardware import Cause, CauseKind
 from gimbal_rt.model import default_params
 from gimbal_rt.planner import FeedForward, Planner, PlannerConfig
 from gimbal_rt.sim.hardware import ModelHardware
@@ -144,7 +147,7 @@ class _Bench(ModelHardware):
     def __init__(self, sc: Any, truth: bool = True) -> None:
         super().__init__(sc, default_params())
         self.has_truth = truth
-        self.cause: str | None = None
+        self.cause: Cause | None = None
         self.stale: dict[int, set[int]] = {}  # cycle -> axes whose TPDO1 is "missing"
         self.enable_calls = 0
         self.quick_stops = 0
@@ -160,7 +163,7 @@ class _Bench(ModelHardware):
     def truth(self) -> tuple[float, ...] | None:
         return super().truth() if self.has_truth else None
 
-    def health(self) -> str | None:
+    def health(self) -> Cause | None:
         return self.cause
 
     def quick_stop(self) -> None:
@@ -275,15 +278,18 @@ def test_health_cause_quick_stops_then_fault_then_reset_holds_the_current_pose()
     c, ev, rec = _cycle(sc, hw)
     c.run(300)
     assert c.state is State.MOVING
-    hw.cause = "node 2: heartbeat lost"
+    hw.cause = Cause(CauseKind.HEARTBEAT_LOST, "node 2: heartbeat lost", node=2)
     c.run(5)
     assert hw.quick_stops == 1 and c.state is State.FAULT
     states = [(e.data["from"], e.data["to"]) for e in ev.events if e.kind == "state"]
     assert states[-2:] == [("moving", "quick-stopped"), ("quick-stopped", "fault")]
-    assert [e.data["cause"] for e in ev.events if e.kind == "quick_stop"] == [hw.cause]
+    stops = [e.data for e in ev.events if e.kind == "quick_stop"]
+    assert stops == [{"cause": "node 2: heartbeat lost", "cause_kind": "heartbeat_lost",
+                      "node": 2}]
     assert [e.data["by"] for e in ev.events if e.kind == "goal_replaced"] == ["quick_stop"]
     assert np.all(rec.record.tau[-4:] == 0.0)
-    assert c.status()["faults"] == [hw.cause] and c.status()["state"] == "fault"
+    assert c.status()["faults"] == ["node 2: heartbeat lost"] and c.status()["state"] == "fault"
+    assert c.status()["fault_kinds"] == ["heartbeat_lost"] and c.cause == hw.cause
     t = Ticket()
     c.inbox.put(dict(GOAL), t)
     c.step()
@@ -301,7 +307,8 @@ def test_health_cause_quick_stops_then_fault_then_reset_holds_the_current_pose()
     assert "enabled" in ev.kinds() and "fault_reset" in ev.kinds()
     # the enable that did not take (the cause still there) was said, once
     failed = [e for e in ev.events if e.kind == "enable_failed"]
-    assert [e.data["cause"] for e in failed] == ["node 2: heartbeat lost"]
+    assert [(e.data["cause"], e.data["cause_kind"]) for e in failed] == [
+        ("node 2: heartbeat lost", "heartbeat_lost")]
     t2 = Ticket()
     c.inbox.put({**GOAL, "arrive": 1.0}, t2)
     c.step()
@@ -360,8 +367,9 @@ def test_cycles_skipped_in_a_row_stop_the_gimbal() -> None:
                                       stall_periods=2), [ev])
     c.run(200)
     assert c.state is State.FAULT and hw.quick_stops == 1
-    n = int(c.cause.split("loop: stalled, ")[1].split()[0])
-    assert n >= 30 and "cycles missed in a row" in c.cause, c.cause
+    assert c.cause is not None and c.cause.kind is CauseKind.LOOP_STALLED, c.cause
+    n = c.cause.count
+    assert n is not None and n >= 30 and "cycles missed in a row" in c.cause.text, c.cause
     timing = [e for e in ev.events if e.kind == "timing"]
     skipped = sum(e.data["skipped"] for e in timing)
     assert skipped >= 30 and c.timing.skipped >= 30, (skipped, c.timing.skipped)
@@ -371,7 +379,7 @@ class _Booting(_Bench):
     """Drives not yet enabled at cycle 0: ``enable()`` walks them there in ``walk`` cycles
     (or fails with ``fail`` after them); the torque quantum is known only once enabled."""
 
-    def __init__(self, sc: Any, walk: int = 4, fail: str | None = None) -> None:
+    def __init__(self, sc: Any, walk: int = 4, fail: Cause | None = None) -> None:
         super().__init__(sc)
         self._enabled = False
         self.walk, self.fail = walk, fail
@@ -413,11 +421,14 @@ def test_booting_enables_the_drives_in_its_own_cycles_and_then_sets_the_quantum(
     ctrl = c.controller
     assert isinstance(ctrl, GimbalController) and ctrl._quantum == (8.3e-3,) * 3
     # a walk that fails: FAULT with the cause, said as enable_failed; enable retries
-    hw2 = _Booting(sc, fail="node 1, enable: not OPERATION ENABLED after 1 s")
+    hw2 = _Booting(sc, fail=Cause(CauseKind.ENABLE_FAILED,
+                                  "node 1, enable: not OPERATION ENABLED after 1 s", node=1))
     c2, ev2, _ = _cycle(sc, hw2)
     c2.run(10)
     assert c2.state is State.FAULT and c2.cause == hw2.fail
-    assert [e.data["cause"] for e in ev2.events if e.kind == "enable_failed"] == [hw2.fail]
+    assert [e.data for e in ev2.events if e.kind == "enable_failed"] == [hw2.fail.fields()]
+    to_fault = [e.data for e in ev2.events if e.kind == "state" and e.data["to"] == "fault"]
+    assert [d["cause_kind"] for d in to_fault] == ["enable_failed"]
     hw2.fail, hw2.cause = None, None
     c2.inbox.put({"command": "enable"})
     c2.run(10)
@@ -480,7 +491,8 @@ def test_a_stall_is_counted_once_and_the_deadlines_reanchored(limit: int | None)
     if limit is None:
         assert c.state.running
     else:
-        assert c.state is State.FAULT and c.cause is not None and "stalled" in c.cause
+        assert c.state is State.FAULT and c.cause is not None
+        assert c.cause.kind is CauseKind.LOOP_STALLED and "stalled" in c.cause.text
 
 
 # ---------------------------------------------------------------------------- bridging
@@ -611,6 +623,71 @@ def test_record_layout_by_name() -> None:
     assert field_slice("q_ref") == slice(2, 5)
     with pytest.raises(KeyError, match="fields"):
         r.field("nope")
+
+
+class _Recording(_Bench):
+    """The busless model that keeps the torque of each ``write``."""
+
+    def __init__(self, sc: Any) -> None:
+        super().__init__(sc)
+        self.written: list[float] = [math.nan] * 3
+
+    def write(self, tau: Any) -> None:
+        self.written = [float(x) for x in tau]
+        super().write(tau)
+
+
+@pytest.mark.parametrize("mode", ["lpv", "lpv-ftc"])
+def test_the_row_holds_each_field_by_its_name_in_fields(mode: str) -> None:
+    """Each column of every row, found by its name in FIELDS, against the object it reports
+    at that cycle (the cycle's reference, the hardware's measurement and torque, the observers'
+    estimates, the lifecycle code); every field of FIELDS is checked, and a row builder whose
+    sources lack a field of FIELDS, have one more or the wrong width is refused, naming it."""
+    sc = _sc(duration=0.3, controller={"mode": mode}, goal=[{"at": 0.0, **GOAL}])
+    hw = _Recording(sc)
+    c: Cycle
+    checked: set[str] = set()
+
+    def expected() -> dict[str, list[float]]:
+        ftc = c.ftc
+        if ftc is not None:
+            ax = ftc.axes
+            hat = ([a.q_hat for a in ax], [a.qd_hat for a in ax])
+            est = ([a.est_q.gamma for a in ax], [a.est_q.offset for a in ax],
+                   [a.est_qd.gamma for a in ax], [a.est_qd.offset for a in ax])
+        else:
+            hat = (list(c.controller.q_used), list(c.controller.v_used))
+            est = ([1.0] * 3, [0.0] * 3, [1.0] * 3, [0.0] * 3)
+        truth = hw.truth()
+        assert truth is not None
+        return {"cycle": [c.k], "t": [c.k * DT], "q_ref": list(c.ref), "q_meas": list(hw.q_meas),
+                "qd_meas": list(hw.qd_meas), "q_hat": hat[0], "qd_hat": hat[1],
+                "tau": hw.written, "gamma_q": est[0], "offset_q": est[1], "gamma_qd": est[2],
+                "offset_qd": est[3], "q": list(truth[:3]), "qd": list(truth[3:]),
+                "lateness_us": [0.0], "compute_us": [0.0], "bus_wait_us": [0.0],
+                "state": [c.state.code]}
+
+    def on_row(row: tuple[float, ...]) -> None:
+        want = expected()
+        assert list(want) == [n for n, _ in FIELDS]  # this test knows every field
+        for name, values in want.items():
+            sl = field_slice(name)
+            got = [row[sl]] if isinstance(sl, int) else list(row[sl])
+            assert got == values, (c.k, name, got, values)
+            checked.add(name)
+
+    c = Cycle(spec_from_scenario(sc, GAINS, default_params()), hw,
+              sinks=[CallbackSink(on_row)])
+    c.run(120)
+    assert checked == {n for n, _ in FIELDS} and c.state is State.MOVING
+    full = {name: ("0.0",) * n for name, n in FIELDS}
+    assert len(row_builder(("x",), full)(1)) == NCOL
+    with pytest.raises(ValueError, match="'state'"):
+        row_builder(("x",), {n: v for n, v in full.items() if n != "state"})
+    with pytest.raises(ValueError, match="'extra'"):
+        row_builder(("x",), {**full, "extra": ("0.0",)})
+    with pytest.raises(ValueError, match="'q_ref' is 3 wide, 2 given"):
+        row_builder(("x",), {**full, "q_ref": ("0.0", "0.0")})
 
 
 def test_timing_stats_count_overruns_and_stalls_apart_from_the_cycles_a_stall_skipped() -> None:

@@ -11,6 +11,7 @@ import pytest
 from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from drive_emulator.sensors import SensorConfig
 from gimbal_rt.fieldbus import Cia402Master, MasterConfig, MasterError
+from gimbal_rt.hardware import CauseKind
 from gimbal_rt.model import Plant
 from protocol.bus import BusConfig
 from protocol.cia402 import State
@@ -99,7 +100,10 @@ def test_fault_is_reported_and_the_walk_recovers() -> None:
         master.sync()
     assert master.state(2) is State.FAULT
     assert master.state(1) is State.OPERATION_ENABLED
-    assert master.health() == "node 2: EMCY 0x8400 (over-speed), error register 0x21"
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node, cause.code) == (CauseKind.EMCY, 2,
+                                                                          0x8400)
+    assert str(cause) == "node 2: EMCY 0x8400 (over-speed), error register 0x21"
     assert not master.enabled
     master.enable()  # non-blocking: fault reset and the walk, carried by the next cycles
     cycles = 0

@@ -4,6 +4,7 @@ against the Eq 5.5 pseudo-inverse it replaced."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -196,26 +197,90 @@ def test_ftc_config_refuses_bad_coast_and_healthy_settings() -> None:
         FtcConfig(coast_gravity=1)  # type: ignore[arg-type]
 
 
+def _axis(est: KinematicFault, q_of_t: Callable[[float], float], fault: Callable[
+        [float, float, float], tuple[float, float]], n: int, dt: float = 1e-3) -> float:
+    """Drive ``est`` with a synthetic axis: true q(t), readings ``fault(t, q, qd)`` (the
+    velocity a count difference over the cycle, as the drives measure), an onset flagged by
+    the caller when the readings change. Returns the largest |virtual - true| position."""
+    q_prev = q_of_t(0.0)
+    prev: tuple[float, float] | None = None
+    worst = 0.0
+    for k in range(1, n + 1):
+        t = k * dt
+        q = q_of_t(t)
+        qd = (q - q_prev) / dt
+        q_prev = q
+        yq, yv = fault(t, q, qd)
+        # the pipeline's kinematic residual would flag this cycle: the readings' law changed
+        law = fault(t, 1.0, 1.0), fault(t, 0.0, 0.0)
+        onset = prev is not None and law != prev
+        prev = law
+        vq = (yq - est.fq) / est.gq
+        est.step(yq, yv, vq, 1.0 if onset else 0.0, onset)
+        if k > 1:
+            worst = max(worst, abs((yq - est.fq) / est.gq - q))
+    return worst
+
+
 def test_kinematic_estimator_finds_gain_ratio_and_velocity_offset() -> None:
     """KinematicFault on a synthetic axis: q = 0.3 + 0.2 sin(2 t), sensors y_q = 0.7 q (a gain
-    fault) and y_qd = qd + 0.2 (an offset) from the onset on. Kinematics alone determines
-    rho = gamma_q / gamma_qd = 0.7 and f_qd = 0.2 (the injected fault), and with the default
-    hypothesis (velocity gain unchanged, no dynamics learnt) the position pair too."""
-    dt = 1e-3
-    est = KinematicFault(dt)
-    q_prev = 0.3
-    for k in range(1, 3001):
-        t = k * dt
-        q = 0.3 + 0.2 * math.sin(2.0 * t)
-        qd = (q - q_prev) / dt  # a count difference over the cycle, as the drives measure
-        q_prev = q
-        faulty = k >= 1000
-        yq = 0.7 * q if faulty else q
-        yv = qd + 0.2 if faulty else qd
-        vq = (yq - est.fq) / est.gq
-        est.step(yq, yv, 0.0, 0.0, vq, 1.0 if k == 1000 else 0.0, k == 1000)
+    fault) and y_qd = qd + 0.2 (an offset) from 1 s on, while the axis moves. Kinematics
+    determines rho = gamma_q / gamma_qd = 0.7 and f_qd = 0.2; the position continuity over the
+    first 50 ms gives gamma_q, close to rho: hypothesis "velocity gain 1" (one fewer change),
+    so the injected fault exactly."""
+    est = KinematicFault(1e-3)
+    worst = _axis(est, lambda t: 0.3 + 0.2 * math.sin(2.0 * t),
+                  lambda t, q, qd: (0.7 * q, qd + 0.2) if t >= 1.0 else (q, qd), 3000)
     assert est.episodes == 1 and est.fallbacks == 0
+    assert est.identified and est.choice == 1
     assert est.rho == pytest.approx(0.7, abs=2e-3)
     assert est.fv == pytest.approx(0.2, abs=2e-3)
     assert (est.gq, est.gv) == (pytest.approx(0.7, abs=2e-3), 1.0)
     assert est.fq == pytest.approx(0.0, abs=1e-3)
+    # never a jump: the 0.09 rad the reading jumped by at the onset never reached the output
+    assert worst < 2e-3
+
+
+def _rest_then_move(t: float) -> float:
+    """At rest at 0.5 rad until 1.5 s, then 0.2 rad over 2 s (smooth cosine)."""
+    if t < 1.5:
+        return 0.5
+    s = min((t - 1.5) / 2.0, 1.0)
+    return 0.5 + 0.1 * (1.0 - math.cos(math.pi * s))
+
+
+@pytest.mark.parametrize("fault, expected, choice", [
+    # q gain + qd offset: "velocity gain 1" has 2 changes, "position gain 1" 3
+    ((0.7, 0.0, 1.0, 0.2), (0.7, 0.0, 1.0, 0.2), 1),
+    # q offset + qd gain: 2 changes each way (a tie): the last-known position gain (1) stays
+    ((1.0, 0.2, 0.7, 0.0), (1.0, 0.2, 0.7, 0.0), 5),
+])
+def test_kinematic_estimator_onset_at_rest_minimum_cardinality(
+        fault: tuple[float, float, float, float], expected: tuple[float, float, float, float],
+        choice: int) -> None:
+    """An onset at rest (1 s), motion from 1.5 s: until then the virtual position holds the
+    anchor (at rest any (gamma, f) that reads q0 is exact), then rho and f_qd from kinematics
+    and the scale by the fewest changed parameters."""
+    gq, fq, gv, fv = fault
+    est = KinematicFault(1e-3)
+    worst = _axis(est, _rest_then_move,
+                  lambda t, q, qd: (gq * q + fq, gv * qd + fv) if t >= 1.0 else (q, qd), 4000)
+    assert est.episodes == 1 and est.fallbacks == 0 and est.choice == choice
+    for got, want in zip((est.gq, est.fq, est.gv, est.fv), expected, strict=True):
+        assert got == pytest.approx(want, abs=3e-3)
+    # the scale was wrong only while rho was not yet identified, over the first mrad of motion
+    assert worst < 2e-3
+
+
+def test_kinematic_estimator_fault_end_is_a_new_onset_and_healthy() -> None:
+    """A fault (gain on both sensors' ratio, offset on the velocity) that ends while moving: the
+    end is a new onset with its own anchor, and the healthy hypothesis is taken first."""
+    est = KinematicFault(1e-3)
+
+    def fault(t: float, q: float, qd: float) -> tuple[float, float]:
+        return (0.7 * q, qd + 0.2) if 1.0 <= t < 2.5 else (q, qd)
+
+    worst = _axis(est, lambda t: 0.3 + 0.2 * math.sin(2.0 * t), fault, 4000)
+    assert est.episodes == 2 and est.fallbacks == 0 and est.choice == 4
+    assert (est.gq, est.fq, est.gv, est.fv) == (1.0, 0.0, 1.0, 0.0)
+    assert worst < 2e-3

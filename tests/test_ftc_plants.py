@@ -4,7 +4,9 @@
 Healthy sensors: no fault is declared (no estimator episode opens, every estimate stays exactly
 (1, 0)) and the pointing is within 1.3x of the same run without FTC. The thesis' gate alone
 (kinematic_gate 0, loop on q_hat) declares faults on the same healthy sensors: that is what
-the kinematic gate is for (docs/ftc.md "Plants that are not the model").
+the kinematic gate is for (docs/ftc.md "Plants that are not the model"). With the Tables
+5.2-5.5 faults the thesis' estimators fall back to the raw sensors (the run-away guard), and
+``estimator = "kinematic"`` compensates them on every plant (a 12 s schedule of them).
 """
 
 from __future__ import annotations
@@ -61,6 +63,13 @@ def test_healthy_sensors_no_fault_declared_and_no_cost(plant: str) -> None:
         assert abs(a.kin_residual) < 2.5e-4
     # measured: equal (the loop is on the sensors while nothing is suspected)
     assert rms <= 1.3 * base
+    # the kinematic estimator (docs/ftc.md): nothing declared, the raw sensors to the bit
+    rms_k, ftc_k = _run(_scenario(True, plant, estimator="kinematic"))
+    assert ftc_k is not None
+    assert _declared(ftc_k) == 0 and ftc_k.fallbacks == 0
+    for a in ftc_k.axes:
+        assert (a.gamma_q, a.offset_q, a.gamma_qd, a.offset_qd) == (1.0, 0.0, 1.0, 0.0)
+    assert rms_k == base
 
 
 def test_thesis_gate_alone_declares_faults_on_healthy_sensors() -> None:
@@ -170,3 +179,43 @@ def test_guard_does_not_act_on_the_model_itself() -> None:
     assert ftc.fallbacks == 0
     assert max(a.model_error for a in ftc.axes) < 0.5 * ftc.config.guard
     assert rms < 0.1 * base
+
+
+# The Tables 5.2-5.5 faults on a 12 s schedule (faults of table-4-2-faults-ftc.toml moved): the
+# [10, 20) s ones at [2, 4) (onset while moving), the [40, 45) s ones (gain and offset on both
+# sensors) at [4, 6) (a change of fault while moving), healthy from 6 s (an end while moving),
+# and link 1's [30, 40) s ones at [10, 12) (onset at rest, q1 offset + qd1 gain: a tie of the
+# minimum-cardinality diagnosis, the last-known position gain kept). Link 2's [30, 40) s pair
+# (q2 gain, qd2 offset) is left out: at 10 s link 2 rests at q2 = 0, where a position gain is
+# invisible, so both hypotheses tie and the last-known gain (1) is wrong (docs/ftc.md).
+SHORT = {10.0: (2.0, 4.0), 40.0: (4.0, 6.0), 30.0: (10.0, 12.0)}
+# Measured pointing RMS over the 12 s, deg (no FTC: 12.41 to 12.43 on all four).
+KINEMATIC_12S = {None: 0.0309, "heavy": 0.0325, "light": 0.0628, "sticky": 0.0174}
+
+
+def _short_faults_scenario(with_ftc: bool, plant: str | None) -> Scenario:
+    sc = load_scenario(ROOT / "scenarios" / "table-4-2.toml")
+    if plant is not None:
+        sc = with_plant(sc, ROOT / "tests" / "data" / f"plant-{plant}.toml")
+    faults = tuple(dataclasses.replace(f, start=SHORT[f.start][0], end=SHORT[f.start][1])
+                   for f in load_scenario(ROOT / "scenarios" / "table-4-2-faults-ftc.toml").faults
+                   if not (f.start == 30.0 and f.axis == 2))
+    mode = "lpv-ftc" if with_ftc else "lpv"
+    ctrl = dataclasses.replace(sc.controller, mode=mode, ftc=dataclasses.replace(
+        sc.controller.ftc, estimator="kinematic"))
+    return dataclasses.replace(sc, duration=DURATION, faults=faults, mode=mode, controller=ctrl)
+
+
+@pytest.mark.parametrize("plant", (None, *PLANTS))
+def test_kinematic_estimator_compensates_the_faults_on_every_plant(plant: str | None) -> None:
+    """ftc.estimator = "kinematic": both sensors of an axis from kinematics (plant-independent)
+    and the onset's continuity, on the model itself and on the three plants (robust gains of
+    table-4-2.toml). Budget: 2x the measured RMS, and at least 5x better than no FTC (measured
+    ~200x); no axis falls back."""
+    base, _ = _run(_short_faults_scenario(False, plant))
+    rms, ftc = _run(_short_faults_scenario(True, plant))
+    assert ftc is not None
+    assert ftc.fallbacks == 0
+    assert [a.kinest.episodes if a.kinest is not None else -1 for a in ftc.axes] == [4, 3, 0]
+    assert rms <= 2.0 * KINEMATIC_12S[plant]
+    assert rms <= base / 5.0

@@ -2,7 +2,8 @@
 without the bus: fast enough for four plants): the written parameter file against the true
 plant. The excitation is 20 s of gimbal time instead of the default 120 s (the issue allows a
 shorter one in tests); the figures measured there are well inside the limits asserted, which
-are the issue's (docs/identify.md)."""
+are the issue's (docs/identify.md). The fixed plants' runs also check the shipped
+identifications of those plants (tests/data/identified-*.toml) against a fresh one."""
 
 from __future__ import annotations
 
@@ -76,3 +77,14 @@ def test_fixed_plants_recovered(name: str, tmp_path: Path,
     assert np.all(np.abs(_coulomb(ident) - tc) < 0.15 * tc + 0.005)
     assert ident.friction is not None and min(ident.friction.static) >= min(
         ident.friction.coulomb)
+    # the shipped identification of this plant (tests/data/identified-<name>.toml, used by
+    # tests/test_identify_table42.py) is still what identify finds, within the same limits
+    shipped = load_params(PLANTS / f"identified-{name}.toml")
+    sb, sg = _errors(shipped, ident)
+    assert sb < 0.05 and sg < 0.05, (sb, sg)
+    sv = np.array(shipped.viscous_axes)
+    assert np.all(np.abs(np.array(ident.viscous_axes) - sv) < 0.10 * sv)
+    sc = _coulomb(shipped)
+    assert np.all(np.abs(_coulomb(ident) - sc) < 0.15 * sc + 0.005)
+    print(f"\nplant-{name}: identified against the true plant: mass matrix {eb:.4f}, gravity "
+          f"{eg:.4f}; against the shipped identified-{name}.toml: {sb:.2e}, {sg:.2e}")

@@ -7,13 +7,16 @@ clock through ``lockstep_tick``)."""
 from __future__ import annotations
 
 import math
+import struct
 
+import can
 import pytest
 
 from drive_emulator.cascade import SETTLING_TIME
 from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from gimbal_rt.fieldbus import Cia402Master, MasterConfig
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
+from gimbal_rt.hardware import CauseKind
 from gimbal_rt.model import Plant
 from protocol.cia301 import NmtState
 from protocol.cia402 import Mode, State
@@ -60,9 +63,10 @@ def test_heartbeat_lost_after_three_producer_times() -> None:
         _cycle(master)
     # last heartbeat at most 100 ms before k0; loss declared past 3 x 100 ms after it
     assert 200 <= master.k - k0 <= 301, master.k - k0
-    assert master.health() is not None
-    assert master.health().startswith("node 2: heartbeat lost (none for 30")  # type: ignore[union-attr]
-    assert master.health().endswith("producer time 100 ms)")  # type: ignore[union-attr]
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node) == (CauseKind.HEARTBEAT_LOST, 2)
+    assert str(cause).startswith("node 2: heartbeat lost (none for 30")
+    assert str(cause).endswith("producer time 100 ms)")
     # its last statusword says nothing any more: unknown, not "OPERATION ENABLED"
     assert master.drive_states() == ("OPERATION ENABLED", "UNKNOWN (heartbeat lost)",
                                       "OPERATION ENABLED")
@@ -104,7 +108,10 @@ def test_three_tpdo1_missing_in_a_row() -> None:
     _cycle(master)
     assert master.health() is None
     _cycle(master)
-    assert master.health() == "node 3: 3 TPDO1 missing in a row"
+    cause = master.health()
+    assert cause is not None
+    assert (cause.kind, cause.node, cause.count) == (CauseKind.TPDO_MISSING, 3, 3)
+    assert str(cause) == "node 3: 3 TPDO1 missing in a row"
     assert master.missed == 3
 
 
@@ -112,7 +119,10 @@ def test_emcy_is_the_cause_and_quick_stop_walks_every_axis_to_disabled() -> None
     master, emu = _rig("h-qs", EmulatorConfig(q0=(0.0, 0.3, 0.0)))
     master.sdo_write(1, 0x2000, 1, 0x4310)
     _cycle(master)
-    assert master.health() == "node 1: EMCY 0x4310 (excess temperature, drive), error register 0x09"
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node, cause.code) == (CauseKind.EMCY, 1,
+                                                                          0x4310)
+    assert str(cause) == "node 1: EMCY 0x4310 (excess temperature, drive), error register 0x09"
     sent = emu.frames_in
     master.quick_stop()  # non-blocking: nothing on the bus yet
     assert emu.frames_in == sent and not master.enabled
@@ -138,7 +148,9 @@ def test_enable_reconfigures_a_drive_that_booted_again() -> None:
     _cycle(master)
     assert master.health() is None  # judged by the next SYNCs: does it fall silent?
     _cycle(master)
-    assert master.health() == "node 2: boot-up seen (the drive restarted)"
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node) == (CauseKind.BOOT_UP, 2)
+    assert str(cause) == "node 2: boot-up seen (the drive restarted)"
     assert master.spoofed_boot == [0, 0, 0]
     master.quick_stop()
     _cycle(master, 300)
@@ -158,18 +170,60 @@ def test_enable_reconfigures_a_drive_that_booted_again() -> None:
     assert master.fresh == [True, True, True] and master.health() is None
 
 
+def test_a_statusword_that_leaves_operation_enabled_is_a_typed_cause() -> None:
+    """A TPDO2 saying SWITCH ON DISABLED (CiA 402 statusword xxxx xxxx x1xx 0000: 0x0040) while
+    enabled: the cause names the node and the state, its kind LEFT_ENABLED."""
+    master, emu = _rig("h-left")
+    _cycle(master, 5)
+    spoof = virtual_bus("h-left")
+    spoof.send(can.Message(arbitration_id=0x282, data=struct.pack("<Hh", 0x0040, 0),
+                           is_extended_id=False))  # TPDO2 of node 2 (predefined set)
+    _cycle(master)
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node) == (CauseKind.LEFT_ENABLED, 2)
+    assert str(cause) == ("node 2: drive left OPERATION ENABLED (SWITCH ON DISABLED, "
+                          "statusword 0x0040)")
+    assert not master.enabled
+
+
+def test_a_re_configuration_that_fails_is_the_enable_failed_cause() -> None:
+    """A drive that restarted as another device (0x1000 other than the EDS's 0x00020192):
+    enable() re-identifies it, fails, and says so in enable_error and a typed cause."""
+    master, emu = _rig("h-refail")
+    _cycle(master, 5)
+    emu.nodes[2].store.set_factory(0x1000, 0, 0x00020191)
+    emu.nodes[2].on_nmt(0x81)  # node 2 restarts
+    _cycle(master, 2)
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node) == (CauseKind.BOOT_UP, 2)
+    master.quick_stop()
+    _cycle(master, 300)
+    master.enable()
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node) == (CauseKind.ENABLE_FAILED, 2)
+    assert str(cause) == master.enable_error == (
+        "node 2, identify, 0x1000:00 Device type: the device says 0x00020191, the EDS "
+        "0x00020192: not the drive the EDS describes")
+    assert not master.enabled
+
+
 def test_enable_with_a_drive_still_lost_keeps_the_cause() -> None:
     master, emu = _rig("h-lost")
     emu.nodes[1].on_nmt(0x02)  # node 1 NMT stopped: no PDOs, no SDO (a dead drive's silence)
     _cycle(master, 3)
     # stopped with its power stage on, the drive faults first (CiA 402 communication error)
-    assert master.health() == ("node 1: EMCY 0x8100 (left NMT operational with the power stage "
-                               "on), error register 0x11")
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node, cause.code) == (CauseKind.EMCY, 1,
+                                                                          0x8100)
+    assert str(cause) == ("node 1: EMCY 0x8100 (left NMT operational with the power stage "
+                          "on), error register 0x11")
     master.quick_stop()
     _cycle(master, 50)
     master.enable()
     _cycle(master, 3)
-    assert master.health() == "node 1: 3 TPDO1 missing in a row"
+    cause = master.health()
+    assert cause is not None
+    assert (cause.kind, cause.node, cause.count) == (CauseKind.TPDO_MISSING, 1, 3)
     assert not master.enabled
 
 

@@ -57,3 +57,26 @@ def test_hash_changes_with_any_value(tmp_path: Path) -> None:
     assert tomllib.loads(text) != tomllib.loads(SHIPPED)
     assert load_params(_write(tmp_path, text)).hash != default_params().hash
     assert load_params(_write(tmp_path, SHIPPED)).hash == default_params().hash
+
+
+def test_oversized_or_endless_files_are_refused_before_parsing(tmp_path: Path) -> None:
+    # A valid document padded past the 1 MiB bound: refused for its size, not parsed.
+    big = _write(tmp_path, SHIPPED + "#" + "x" * (1 << 20) + "\n")
+    with pytest.raises(ParamsError, match=r"p\.toml: larger than 1048576 bytes"):
+        load_params(big)
+    # An endless source reads at most the bound plus one byte, then refuses.
+    with pytest.raises(ParamsError, match="larger than"):
+        load_params("/dev/zero")
+    assert load_params(_write(tmp_path, SHIPPED)).hash == default_params().hash
+
+
+def test_oversized_scenario_is_one_line_exit_2(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    f = tmp_path / "huge.toml"
+    f.write_text('name = "x"\nduration = 1.0\n#' + "y" * (2 << 20) + "\n")
+    r = subprocess.run([sys.executable, "-m", "gimbal_rt.cli", "sim", str(f), "--bus", "none"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "huge.toml" in lines[0] and "larger than" in lines[0], r.stderr

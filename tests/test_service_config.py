@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from dataclasses import replace
+from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -44,7 +45,8 @@ def test_shipped_file_is_the_defaults_but_for_the_log_folder_and_the_cycles_cpu(
 
 def test_values_and_relative_paths(tmp_path: Path) -> None:
     (tmp_path / "z.json5").write_text("{}")
-    (tmp_path / "gains.toml").write_text("")
+    shipped = resources.files("gimbal_rt.data").joinpath("gains.toml").read_text()
+    (tmp_path / "gains.toml").write_text(shipped)  # loaded and checked at load
     cfg = _load(tmp_path, """
         id = "north-3"
         [bus]
@@ -262,3 +264,30 @@ def test_client_mode_takes_the_files_connect_or_is_refused(tmp_path: Path) -> No
     cfg = _load(tmp_path, '[zenoh]\nconfig_file = "empty.json5"\nmode = "client"\n')
     with pytest.raises(ZenohError, match="mode client needs connect/endpoints"):
         zenoh_config(cfg.zenoh)
+
+
+def test_ftc_estimator_choices_are_the_ftcs(tmp_path: Path) -> None:
+    from gimbal_rt.ftc.pipeline import ESTIMATORS
+    from gimbal_rt.service.config import FTC_ESTIMATORS
+    from gimbal_rt.service.spec import build_spec
+
+    assert sorted(FTC_ESTIMATORS) == sorted(ESTIMATORS)
+    assert load_config(None).controller.ftc_estimator == "kinematic"
+    cfg = _load(tmp_path, "[controller]\nftc_estimator = 'rls'")
+    from gimbal_rt.model import default_params
+    from gimbal_rt.synthesis.gains import default_gains
+    spec = build_spec(cfg, default_gains(default_params()), default_params())
+    assert spec.controller.ftc.estimator == "rls"
+    with pytest.raises(ConfigError, match="controller.ftc_estimator: expected one of"):
+        _load(tmp_path, "[controller]\nftc_estimator = 'magic'")
+
+
+def test_a_moved_controller_gains_file_does_not_stop_a_replay_from_reading_the_config(
+        tmp_path: Path) -> None:
+    from gimbal_rt.service.config import config_from_dict
+
+    # replay rebuilds the spec from the logged TOML; the file it names may be gone by then
+    cfg = config_from_dict({"controller": {"gains": str(tmp_path / "gone.toml")}}, "logged")
+    assert cfg.model.gains == str(tmp_path / "gone.toml")
+    with pytest.raises(ConfigError, match="controller.gains:"):  # the service still refuses it
+        _load(tmp_path, "[controller]\ngains = 'gone.toml'")

@@ -12,8 +12,9 @@ docs/benchmarks.md "Why the clock's mechanisms".
 What each mechanism of a RealtimeClock buys:
 
 - deadline k is ``t0 + k * period`` in integer nanoseconds: no accumulated drift over hours;
-- sleep (clock_nanosleep, TIMER_ABSTIME, where libc has it) to ``spin_s`` before the deadline,
-  then spin on time.monotonic_ns: a sleep's own wake-up latency is larger than the spin's;
+- sleep (clock_nanosleep, TIMER_ABSTIME, where libc has it) to ``spin_s`` (``SPIN_S``, 80 us)
+  before the deadline, then spin on time.monotonic_ns: a sleep's own wake-up latency is
+  larger than the spin's, and a longer spin only burns CPU (docs/benchmarks.md);
 - SCHED_FIFO at ``priority``: ordinary load cannot take the CPU from the cycle;
 - affinity to ``cpu``: the cycle on the CPU kept for it (gimbal_rt.cycle.cpu);
 - mlockall, on fault (``MCL_ONFAULT``): a page the cycle has touched once (its first
@@ -61,13 +62,15 @@ from typing import Any, Protocol
 from gimbal_rt.cycle.phase import (
     ALIGN_S,
     GUARD_GAP_NS,
+    GUARD_NS,
     GUARD_ZONE_NS,
     PhaseGuard,
     quiet_phase,
     spin_gaps,
 )
 
-__all__ = ["Clock", "LockstepClock", "PM_QOS_PATH", "RealtimeClock", "SWITCH_INTERVAL"]
+__all__ = ["Clock", "LockstepClock", "PM_QOS_PATH", "RealtimeClock", "SPIN_S",
+           "SWITCH_INTERVAL", "WAKE_NS"]
 
 #: GIL switch interval while a RealtimeClock runs (s); CPython's default is 5 ms.
 SWITCH_INTERVAL = 2e-4
@@ -85,6 +88,14 @@ GC_SLACK_NS = 400_000
 #: Pending young objects that start one whatever the slack: a loop with no slack for
 #: seconds still has its garbage freed (a miss then, rather than memory locked for good).
 GC_FORCE = 50_000
+
+#: How long before a deadline the clock stops sleeping and spins (s): the sleep's wake-up
+#: latency covered, at less than half the CPU a 200 us spin took (docs/benchmarks.md "The clock's
+#: spin and the process CPU per cycle").
+SPIN_S = 80e-6
+#: A SCHED_FIFO sleep's usual wake-up latency here (ns; cyclictest's p50 on the build VM is
+#: 20-30 us): the part of ``spin_s`` the spin does not see.
+WAKE_NS = 20_000
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -174,7 +185,7 @@ class RealtimeClock:
     has_deadlines = True
 
     def __init__(self, period: float, priority: int | None = None, cpu: int | None = None,
-                 lock_memory: bool = True, spin_s: float = 200e-6,
+                 lock_memory: bool = True, spin_s: float = SPIN_S,
                  warn: Callable[[str], None] | None = None, stall_periods: int = 1,
                  switch_interval: float | None = SWITCH_INTERVAL,
                  cpu_dma_latency_us: int | None = None, align: bool = True,
@@ -207,7 +218,10 @@ class RealtimeClock:
         self.stalled = 0
         self.align = align
         self.phase_ns: int | None = None
-        self.guard = PhaseGuard() if guard and self.spin_ns >= GUARD_ZONE_NS else None
+        # The guard watches only the part of the zone the spin sees (it starts a sleep's
+        # wake-up after ``spin_s`` before the deadline).
+        zone_ns = min(GUARD_ZONE_NS, self.spin_ns - WAKE_NS)
+        self.guard = PhaseGuard(zone_ns=zone_ns) if guard and zone_ns > GUARD_NS else None
         self.hops = 0
         self.hopped = 0
         self._warn = warn if warn is not None else self._warnings_warn

@@ -31,7 +31,12 @@ Owns :class:`Cycle`: per cycle k, on the clock it is handed,
    hardware in ``position_mode`` (the drives in CSP, their own cascade closing the loop):
    ``hardware.write_positions(q_ref_k)`` instead, and the row's tau is the torque the drives
    report applying (``hardware.tau_actual``);
-6. the row (gimbal_rt.cycle.record layout) handed to every sink; goal arrivals.
+6. the row (gimbal_rt.cycle.record layout, built from its FIELDS once per Cycle) handed to
+   every sink; goal arrivals.
+
+:meth:`Cycle.step` is these points as calls, read -> update -> write (``_lifecycle_step``,
+``_requests``, ``_measurements``, ``_reference``, ``_control``, ``_write``, ``_timing``, the
+row, ``_idle_work``); every hardware and controller member it uses is in its protocol.
 
 Controlled stop (the ``stop`` command; SHUTDOWN, the service's own command on SIGTERM, which
 the log keeps as any command, so that replay takes it again; an exception in a cycle): from
@@ -65,14 +70,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gimbal_rt.control.controller import GimbalController
+from gimbal_rt.control.ipd import LpvIpd
 from gimbal_rt.cycle.clock import Clock, LockstepClock
 from gimbal_rt.cycle.events import Event
 from gimbal_rt.cycle.inbox import COMMANDS, REPLACE_EVERY_S, GoalInbox, Ticket
 from gimbal_rt.cycle.lifecycle import STATE_CODES, State
+from gimbal_rt.cycle.record import row_builder
 from gimbal_rt.cycle.sinks import Sink
 from gimbal_rt.cycle.spec import CycleSpec
 from gimbal_rt.cycle.timing import TimingStats
-from gimbal_rt.hardware import Hardware
+from gimbal_rt.ftc.pipeline import FtcPipeline
+from gimbal_rt.hardware import Cause, CauseKind, Hardware
 from gimbal_rt.model import optical_axis
 from gimbal_rt.planner import FeedForward, GoalError, Planner, PlannerConfig, validate_goal
 from gimbal_rt.planner.goals import ID_MAX
@@ -101,6 +109,14 @@ TRACEBACK_MAX = 4000
 #: s of an exception in every cycle after which the loop gives up (re-raises)
 ERROR_GIVE_UP_S = 2.0
 _NEVER = 1 << 62  # a cycle that never comes
+_STOP = Cause(CauseKind.OPERATOR, "stop")
+_SHUTDOWN = Cause(CauseKind.OPERATOR, "shutdown")
+
+
+def _as_cause(cause: object) -> Cause:
+    """A hardware's cause as a :class:`Cause` (a hardware that still names it in text only:
+    kind OTHER), so that events and status always carry its kind."""
+    return cause if isinstance(cause, Cause) else Cause(CauseKind.OTHER, str(cause))
 
 
 def _request_copy(request: Any) -> Any:
@@ -114,11 +130,55 @@ def _request_copy(request: Any) -> Any:
         else repr(request)
 
 
+#: The row's columns by record field (gimbal_rt.cycle.record.FIELDS), as the arguments of
+#: :meth:`Cycle.step`'s row call name them; the FTC's observers or the controller's inputs.
+_ROW_ARGS = ("k", "dt", "ref", "qm", "qdm", "t", "s", "times", "code", "ftc", "ctrl")
+_ROW_COMMON: dict[str, tuple[str, ...]] = {
+    "cycle": ("k",), "t": ("k * dt",), "q_ref": ("ref[0]", "ref[1]", "ref[2]"),
+    "q_meas": ("qm[0]", "qm[1]", "qm[2]"), "qd_meas": ("qdm[0]", "qdm[1]", "qdm[2]"),
+    "tau": ("t[0]", "t[1]", "t[2]"), "q": ("s[0]", "s[1]", "s[2]"),
+    "qd": ("s[3]", "s[4]", "s[5]"), "lateness_us": ("times[0]",),
+    "compute_us": ("times[1]",), "bus_wait_us": ("times[2]",), "state": ("code",)}
+_ROW_FTC = {  # what the I-PD closed on: the observers' estimates
+    "q_hat": ("a1.q_hat", "a2.q_hat", "a3.q_hat"),
+    "qd_hat": ("a1.qd_hat", "a2.qd_hat", "a3.qd_hat"),
+    "gamma_q": ("e1q.gamma", "e2q.gamma", "e3q.gamma"),
+    "offset_q": ("e1q.offset", "e2q.offset", "e3q.offset"),
+    "gamma_qd": ("e1v.gamma", "e2v.gamma", "e3v.gamma"),
+    "offset_qd": ("e1v.offset", "e2v.offset", "e3v.offset")}
+_ROW_FTC_PRELUDE = ("a1, a2, a3 = ftc.axes",
+                    "e1q, e2q, e3q = a1.est_q, a2.est_q, a3.est_q",
+                    "e1v, e2v, e3v = a1.est_qd, a2.est_qd, a3.est_qd")
+_ROW_PLAIN = {  # no FTC: what the controller used, the sensor model's identity
+    "q_hat": ("qu[0]", "qu[1]", "qu[2]"), "qd_hat": ("vu[0]", "vu[1]", "vu[2]"),
+    "gamma_q": ("1.0",) * 3, "offset_q": ("0.0",) * 3, "gamma_qd": ("1.0",) * 3,
+    "offset_qd": ("0.0",) * 3}
+_ROW_PLAIN_PRELUDE = ("qu, vu = ctrl.q_used, ctrl.v_used",)
+
+
+def _row_builder(ftc: bool) -> Any:
+    """The row of a cycle with (``ftc``) or without FTC observers, from FIELDS."""
+    if ftc:
+        return row_builder(_ROW_ARGS, {**_ROW_COMMON, **_ROW_FTC}, _ROW_FTC_PRELUDE)
+    return row_builder(_ROW_ARGS, {**_ROW_COMMON, **_ROW_PLAIN}, _ROW_PLAIN_PRELUDE)
+
+
 class Controller(Protocol):
     """What the cycle calls (GimbalController, or another controller handed in)."""
 
     q_used: list[float]
     v_used: list[float]
+
+    @property
+    def ftc(self) -> FtcPipeline | None:
+        """The FTC pipeline (mode "lpv-ftc"), whose observers the row and bridging read."""
+
+    @property
+    def ipd(self) -> LpvIpd | None:
+        """The I-PD (None: no integrators to set at a bumpless hold)."""
+
+    def set_torque_quantum(self, quantum: Sequence[float] | None) -> None:
+        """The drives' torque resolution (N m per axis; None: exact), once they are up."""
 
     def step(self, q_meas: Vec, qd_meas: Vec, q_ref: Vec, tau_ff: Vec | None,
              q_clean: Vec | None, qd_clean: Vec | None,
@@ -136,7 +196,11 @@ class _DriveCascade:
     def __init__(self) -> None:
         self.q_used = [0.0, 0.0, 0.0]
         self.v_used = [0.0, 0.0, 0.0]
-        self.ftc = None
+        self.ftc: FtcPipeline | None = None
+        self.ipd: LpvIpd | None = None
+
+    def set_torque_quantum(self, quantum: Sequence[float] | None) -> None:
+        pass  # the drives quantise their own cascade's torque
 
     def step(self, q_meas: Vec, qd_meas: Vec, q_ref: Vec, tau_ff: Vec | None,
              q_clean: Vec | None, qd_clean: Vec | None,
@@ -172,8 +236,8 @@ class Cycle:
         if params is None:  # the model is decided by the entry point, never guessed here
             raise ValueError("CycleSpec.params: the controller's model must be given (the "
                              "entry point decides it, with the gains)")
-        # Optional capability (gimbal_rt.hardware): position targets to the drives' cascades.
-        self._position = bool(getattr(hw, "position_mode", False))
+        # position targets to the drives' cascades (gimbal_rt.hardware), or torques
+        self._position = bool(hw.position_mode)
         if self._position != (spec.mode == "drive-pid") and (controller is None
                                                              or self._position):
             raise ValueError(
@@ -183,8 +247,6 @@ class Cycle:
                 "every other mode torques")
         if self._position:
             controller = _DriveCascade()
-            self._tau_actual: Sequence[float] = hw.tau_actual  # type: ignore[attr-defined]
-            self._write_positions = hw.write_positions  # type: ignore[attr-defined]
         elif controller is None:
             gc_ = GimbalController(spec.gains, spec.controller, params=params)
             if spec.q0 is not None:
@@ -192,8 +254,12 @@ class Cycle:
                           hold=not spec.feedforward)
             controller = gc_
         self.controller: Controller = controller
+        self._tau_actual = hw.tau_actual
+        self._write_positions = hw.write_positions
         self._tau = np.zeros(3)
-        self.ftc = getattr(controller, "ftc", None)
+        self.ftc = controller.ftc
+        # the row: FIELDS' order, built once (gimbal_rt.cycle.record.row_builder)
+        self._row = _row_builder(self.ftc is not None)
         self.planner_cfg: PlannerConfig | None = None
         self.planner: Planner | None = None
         if spec.planner is not None:
@@ -238,20 +304,15 @@ class Cycle:
         self.bridged_axes = [0, 0, 0]
         self._health = hw.health
         self._fresh: Sequence[bool] = hw.fresh
-        # Optional (gimbal_rt.hardware): work between cycles, off the timed path.
-        self._idle = getattr(hw, "idle", None)
-        # Optional (gimbal_rt.fieldbus): frames that cannot be the drives', counted there.
-        self._bus_report = getattr(hw, "bus_report", None)
-        self._bus_counts = getattr(hw, "bus_counts", None)
-        # Optional, simulation only (gimbal_rt.hardware): the fault-free sensors.
-        self._q_clean = getattr(hw, "q_clean", None)
-        self._qd_clean = getattr(hw, "qd_clean", None)
-        self._open_loop = bool(getattr(spec.controller, "ftc_open_loop", False))
+        self._hw_idle = hw.idle  # work between cycles, off the timed path
+        # simulation only (None elsewhere): the fault-free sensors, for [ftc] open_loop
+        self._q_clean = hw.q_clean
+        self._qd_clean = hw.qd_clean
         # State.
         self.k = 0
         self.state = State.BOOTING
         self._code = STATE_CODES[self.state]
-        self.cause: str | None = None  # the active fault, if any
+        self.cause: Cause | None = None  # the active fault, if any
         self._enable_wanted = False
         self._enable_pending = False  # an enable() asked, its outcome not yet seen
         self._boot_enable = False  # BOOTING asked enable() (once)
@@ -268,7 +329,7 @@ class Cycle:
         self._stop_t = [0.0, 0.0, 0.0]  # s to rest per axis
         self._stop_rest = -1  # cycle the reference is at rest
         self._stop_disable = False
-        self._stop_cause = ""
+        self._stop_cause: Cause = _STOP
         # Tickets answered once their transition ended: (ticket, command, deadline cycle).
         self._pending: list[tuple[Ticket, str, int]] = []
         self.errors = 0  # exceptions caught in cycles
@@ -320,159 +381,180 @@ class Cycle:
         return done
 
     def step(self) -> None:
-        """One cycle (see the module docstring)."""
+        """One cycle: read -> update -> write (the module docstring's points 1 to 6)."""
         k = self.k
         self._step_k = k
-        hw = self.hardware
-        clock = self.clock
+        clock, hw = self.clock, self.hardware
+        # ---- read: SYNC k, the sensors latched at t_k
         late = clock.wait(k)
         timed = clock.timed
         t_wake = clock.now_ns() if timed else 0
-        hw.read(k)  # SYNC k: the sensors latch the state at t_k
+        hw.read(k)
         t_read = clock.now_ns() if timed else 0
         s = hw.truth()
         if s is None:
             s = _NAN6
-        # ---- lifecycle
+        # ---- update: the lifecycle, the requests, then the loop where it is closed
+        self._lifecycle_step(k)
+        self._requests(k)
         state = self.state
         if state is _HOLDING or state is _MOVING or state is _STOPPING:
-            cause = self._health()
-            if cause is not None:
-                self._quick_stop(k, cause)
-            elif state is _STOPPING:
-                self._stopping(k)
-        else:
-            self._lifecycle(k)
-        if self._pending and k >= self._pending[0][2]:
-            self._pending_timeout(k)
-        # ---- requests (scenario goals enter the inbox at their cycle)
-        if k >= self._next_goal_k:
-            self._feed_goals(k)
-        if self._inq or self.inbox.source is not None:
-            self._drain(k)
-        if k >= self._next_report:
-            self._report_inbox(k)
-        qm, qdm = hw.q_meas, hw.qd_meas
-        ctrl = self.controller
-        ref = self.ref
-        state = self.state
-        if state is _HOLDING or state is _MOVING or state is _STOPPING:
-            fr = self._fresh
-            if not (fr[0] and fr[1] and fr[2]):
-                qm, qdm = self._bridge(k, fr, qm, qdm)
-            elif self.bridged and (self._bridged_prev[0] or self._bridged_prev[1]
-                                   or self._bridged_prev[2]):
-                self._end_bridging(k)
-            # ---- reference
-            planner, ff = self.planner, self.feedforward
-            q_ref, qd_ref, qdd_ref = self.q_ref, self.qd_ref, self.qdd_ref
-            if self._stop_on:
-                self._stop_sample(k)
-                r1, r2, r3 = q_ref.tolist()
-            elif planner is not None:
-                planner.sample(k, q_ref, qd_ref, qdd_ref)
-                r1, r2, r3 = q_ref.tolist()
-            else:
-                if k >= self._next_sp_k:
-                    self._next_setpoint(k)
-                r1, r2, r3 = self._base
-                if ff is not None:
-                    qd_ref[:] = 0.0
-                    qdd_ref[:] = 0.0
-            sines = self._sines
-            if sines:
-                dt = self.dt
-                for i, k0, k1, amp, w, ph in sines:
-                    if k0 <= k < k1:
-                        arg = w * (k - k0) * dt + ph
-                        val = amp * math.sin(arg)
-                        if i == 0:
-                            r1 += val
-                        elif i == 1:
-                            r2 += val
-                        else:
-                            r3 += val
-                        if ff is not None:
-                            qd_ref[i] += amp * w * math.cos(arg)
-                            qdd_ref[i] -= amp * w * w * math.sin(arg)
-            ref[0] = r1
-            ref[1] = r2
-            ref[2] = r3
-            # ---- controller: one call for every mode (drive-pid: the drives' cascades)
-            if self._position:
-                tau = self._tau
-                qu, vu = ctrl.q_used, ctrl.v_used
-                qu[0], qu[1], qu[2] = qm[0], qm[1], qm[2]
-                vu[0], vu[1], vu[2] = qdm[0], qdm[1], qdm[2]
-            elif ff is not None:
-                q_ref[0], q_ref[1], q_ref[2] = r1, r2, r3
-                ff.compute(q_ref, qd_ref, qdd_ref, self.tau_ff)
-                tau = ctrl.step(qm, qdm, ref, self.tau_ff, self._q_clean, self._qd_clean,
-                                qd_ref)
-            else:
-                tau = ctrl.step(qm, qdm, ref, None, self._q_clean, self._qd_clean, None)
-            span = self._sine_span
-            moving = k < self._move_end or span[0] <= k < span[1]
-            if moving is not (self.state is _MOVING) and self.state is not _STOPPING:
-                self._set_state(k, _MOVING if moving else _HOLDING, None)
-        else:
-            tau = self._zero  # drives disabled or on their way there: nothing to command
-        # ---- tau_k acts from SYNC k+1 (over [t_k, t_{k+1}] the drives hold tau_{k-1})
-        if self._position:
-            self._write_positions(ref)  # held (the last position) while not enabled
-            ta = self._tau_actual
-            t1, t2, t3 = float(ta[0]), float(ta[1]), float(ta[2])
-            tau = self._tau
-            tau[0], tau[1], tau[2] = t1, t2, t3
-        else:
-            hw.write(tau)
-            t1, t2, t3 = tau.tolist()
-        if timed:
-            t_end = clock.now_ns()
-            bus_ns = t_read - t_wake
-            comp_ns = t_end - t_read
-            late_ns = round(late * 1e9)
-            missed = clock.has_deadlines and t_end > clock.deadline_ns(k + 1)
-            tm = self.timing
-            stalled = clock.stalled
-            if stalled:
-                self._stalled(k, stalled, late)
-            if clock.hopped:
-                tm.phase_hops += 1
-            tm.record(late_ns, comp_ns, bus_ns, missed)  # a late cycle still controls: no stop
-            lat_us, comp_us, bus_us = late_ns * 1e-3, comp_ns * 1e-3, bus_ns * 1e-3
-        else:
-            lat_us = comp_us = bus_us = 0.0
-        # ---- the row
-        r1, r2, r3 = ref
-        code = self._code
-        ftc = self.ftc
-        if ftc is not None:
-            a1, a2, a3 = ftc.axes
-            e1q, e2q, e3q = a1.est_q, a2.est_q, a3.est_q
-            e1v, e2v, e3v = a1.est_qd, a2.est_qd, a3.est_qd
-            row = (k, k * self.dt, r1, r2, r3, qm[0], qm[1], qm[2], qdm[0], qdm[1], qdm[2],
-                   a1.q_hat, a2.q_hat, a3.q_hat, a1.qd_hat, a2.qd_hat, a3.qd_hat,
-                   t1, t2, t3, e1q.gamma, e2q.gamma, e3q.gamma,
-                   e1q.offset, e2q.offset, e3q.offset, e1v.gamma, e2v.gamma, e3v.gamma,
-                   e1v.offset, e2v.offset, e3v.offset, *s, lat_us, comp_us, bus_us, code)
-        else:
-            qu, vu = ctrl.q_used, ctrl.v_used
-            row = (k, k * self.dt, r1, r2, r3, qm[0], qm[1], qm[2], qdm[0], qdm[1], qdm[2],
-                   qu[0], qu[1], qu[2], vu[0], vu[1], vu[2], t1, t2, t3,
-                   1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, *s,
-                   lat_us, comp_us, bus_us, code)
+            qm, qdm = self._measurements(k)
+            self._reference(k)
+            tau = self._control(k, qm, qdm)
+        else:  # drives disabled or on their way there: nothing to command
+            qm, qdm, tau = hw.q_meas, hw.qd_meas, self._zero
+        # ---- write: tau_k acts from SYNC k+1 (over [t_k, t_{k+1}] the drives hold tau_{k-1})
+        tau = self._write(tau)
+        times = self._timing(k, late, t_wake, t_read) if timed else _ZERO3
+        row = self._row(k, self.dt, self.ref, qm, qdm, tau.tolist(), s, times, self._code,
+                        self.ftc, self.controller)
         for on_cycle in self._on_cycle:
             on_cycle(row)
         arr = self._arrivals
         while arr and arr[0][0] <= k:
             self._arrived(k, s, qm)
         self.k = k + 1
-        # Off the timed path: the hardware's and the sinks' hand-over work (a thread woken in
-        # the middle of the cycle would take the GIL from it; woken now, it has the time until
-        # the next deadline).
-        if self._idle is not None:
-            self._idle()
+        self._idle_work()
+
+    def _lifecycle_step(self, k: int) -> None:
+        """Why first: a cause found in this read stops the gimbal before it is commanded."""
+        state = self.state
+        if state is _HOLDING or state is _MOVING or state is _STOPPING:
+            cause = self._health()
+            if cause is not None:
+                self._quick_stop(k, _as_cause(cause))
+            elif state is _STOPPING:
+                self._stopping(k)
+        else:
+            self._lifecycle(k)
+        if self._pending and k >= self._pending[0][2]:
+            self._pending_timeout(k)
+
+    def _requests(self, k: int) -> None:
+        """Why here: goals and commands act on this cycle's reference (scenario goals enter
+        the inbox at their cycle); what the inbox dropped is said once a second."""
+        if k >= self._next_goal_k:
+            self._feed_goals(k)
+        if self._inq or self.inbox.source is not None:
+            self._drain(k)
+        if k >= self._next_report:
+            self._report_inbox(k)
+
+    def _measurements(self, k: int) -> tuple[Sequence[float], Sequence[float]]:
+        """Why: the controller is handed a measurement of SYNC k on every axis (a stale one
+        bridged, see :meth:`_bridge`)."""
+        hw = self.hardware
+        qm, qdm = hw.q_meas, hw.qd_meas
+        fr = self._fresh
+        if not (fr[0] and fr[1] and fr[2]):
+            return self._bridge(k, fr, qm, qdm)
+        prev = self._bridged_prev
+        if self.bridged and (prev[0] or prev[1] or prev[2]):
+            self._end_bridging(k)
+        return qm, qdm
+
+    def _reference(self, k: int) -> None:
+        """Why one place: the stop ramp, the planner or the scripted setpoints, plus the sines,
+        give ``ref`` (and, when feeding forward, its derivatives in qd_ref / qdd_ref)."""
+        ff = self.feedforward
+        q_ref, qd_ref, qdd_ref = self.q_ref, self.qd_ref, self.qdd_ref
+        if self._stop_on:
+            self._stop_sample(k)
+            r1, r2, r3 = q_ref.tolist()
+        elif self.planner is not None:
+            self.planner.sample(k, q_ref, qd_ref, qdd_ref)
+            r1, r2, r3 = q_ref.tolist()
+        else:
+            if k >= self._next_sp_k:
+                self._next_setpoint(k)
+            r1, r2, r3 = self._base
+            if ff is not None:
+                qd_ref[:] = 0.0
+                qdd_ref[:] = 0.0
+        sines = self._sines
+        if sines:
+            dt = self.dt
+            for i, k0, k1, amp, w, ph in sines:
+                if k0 <= k < k1:
+                    arg = w * (k - k0) * dt + ph
+                    val = amp * math.sin(arg)
+                    if i == 0:
+                        r1 += val
+                    elif i == 1:
+                        r2 += val
+                    else:
+                        r3 += val
+                    if ff is not None:
+                        qd_ref[i] += amp * w * math.cos(arg)
+                        qdd_ref[i] -= amp * w * w * math.sin(arg)
+        ref = self.ref
+        ref[0] = r1
+        ref[1] = r2
+        ref[2] = r3
+
+    def _control(self, k: int, qm: Sequence[float],
+                 qdm: Sequence[float]) -> NDArray[np.float64]:
+        """Why one call for every mode: the controller (with the feed-forward, the FTC) gives
+        tau_k; in mode "drive-pid" the drives' cascades do, on what they measured. Then
+        HOLDING / MOVING follows the reference."""
+        ctrl, ff, ref = self.controller, self.feedforward, self.ref
+        if self._position:
+            tau = self._tau
+            qu, vu = ctrl.q_used, ctrl.v_used
+            qu[0], qu[1], qu[2] = qm[0], qm[1], qm[2]
+            vu[0], vu[1], vu[2] = qdm[0], qdm[1], qdm[2]
+        elif ff is not None:
+            q_ref = self.q_ref
+            q_ref[0], q_ref[1], q_ref[2] = ref[0], ref[1], ref[2]
+            ff.compute(q_ref, self.qd_ref, self.qdd_ref, self.tau_ff)
+            tau = ctrl.step(qm, qdm, ref, self.tau_ff, self._q_clean, self._qd_clean,
+                            self.qd_ref)
+        else:
+            tau = ctrl.step(qm, qdm, ref, None, self._q_clean, self._qd_clean, None)
+        span = self._sine_span
+        moving = k < self._move_end or span[0] <= k < span[1]
+        if moving is not (self.state is _MOVING) and self.state is not _STOPPING:
+            self._set_state(k, _MOVING if moving else _HOLDING, None)
+        return tau
+
+    def _write(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Why: tau_k to the drives (it acts from SYNC k+1 on); in mode "drive-pid" the
+        position targets, and the torque of the row is what the drives report applying."""
+        if not self._position:
+            self.hardware.write(tau)
+            return tau
+        self._write_positions(self.ref)  # held (the last position) while not enabled
+        ta = self._tau_actual
+        out = self._tau
+        out[0], out[1], out[2] = float(ta[0]), float(ta[1]), float(ta[2])
+        return out
+
+    def _timing(self, k: int, late: float, t_wake: int,
+                t_read: int) -> tuple[float, float, float]:
+        """Why after the write: the cycle's compute time ends with the torque sent; a stall
+        the clock found is counted once (and may be a cause). The row's (lateness, compute,
+        bus wait) in us."""
+        clock = self.clock
+        t_end = clock.now_ns()
+        bus_ns = t_read - t_wake
+        comp_ns = t_end - t_read
+        late_ns = round(late * 1e9)
+        missed = clock.has_deadlines and t_end > clock.deadline_ns(k + 1)
+        tm = self.timing
+        stalled = clock.stalled
+        if stalled:
+            self._stalled(k, stalled, late)
+        if clock.hopped:
+            tm.phase_hops += 1
+        tm.record(late_ns, comp_ns, bus_ns, missed)  # a late cycle still controls: no stop
+        return late_ns * 1e-3, comp_ns * 1e-3, bus_ns * 1e-3
+
+    def _idle_work(self) -> None:
+        """Why off the timed path: the hardware's and the sinks' hand-over work (a thread
+        woken in the middle of the cycle would take the GIL from it; woken now, it has the
+        time until the next deadline)."""
+        self._hw_idle()
         for idle in self._on_idle:
             idle()
 
@@ -508,12 +590,13 @@ class Cycle:
         queue = [{"id": gid, "t_arrive": ka * dt} for ka, gid, _ in list(self._arrivals)]
         return {"mode": self.spec.mode, "state": self.state.value, "k": self.k,
                 "t": self.k * dt, "drive_states": drives,
-                "faults": [self.cause] if self.cause is not None else [],
+                "faults": [self.cause.text] if self.cause is not None else [],
+                "fault_kinds": [self.cause.kind.value] if self.cause is not None else [],
                 "goal_queue": queue, "bridged": self.bridged,
                 "bridged_axes": list(self.bridged_axes),
                 "bridging": [i + 1 for i in range(3) if self._bridge_run[i]],
                 "inbox": self.inbox.counts(),
-                **({"bus": self._bus_counts()} if self._bus_counts is not None else {}),
+                **({"bus": bus} if (bus := hw.bus_counts()) is not None else {}),
                 "timing": self.timing.snapshot()}
 
     # ------------------------------------------------------------------ events
@@ -522,18 +605,19 @@ class Cycle:
         for on_event in self._on_event:
             on_event(ev)
 
-    def _set_state(self, k: int, new: State, cause: str | None) -> None:
+    def _set_state(self, k: int, new: State, cause: Cause | None) -> None:
         old = self.state
         if new is old:
             return
         self.state = new
         self._code = STATE_CODES[new]
-        self._emit(k, "state", {"from": old.value, "to": new.value, "cause": cause})
+        self._emit(k, "state", {"from": old.value, "to": new.value,
+                                **(cause.fields() if cause is not None else {"cause": None})})
         if self._pending:
             if new is _HOLDING:
                 self._resolve(k, ("stop", "fault_reset", "enable"), None)
             elif new is State.QUICK_STOPPED and old is _STOPPING and not self._stop_disable:
-                self._resolve(k, ("stop",), cause or "quick stop")
+                self._resolve(k, ("stop",), cause.text if cause is not None else "quick stop")
             elif new is State.FAULT:
                 self._resolve(k, (SHUTDOWN,), None)
 
@@ -574,9 +658,8 @@ class Cycle:
         """What the inbox coalesced or dropped since the last report: one event each (if any);
         the same for the hardware's frames that cannot be the drives' (``bus_spoof``)."""
         self._next_report = k + self._report_every
-        if self._bus_report is not None:
-            for what, node, n, total in self._bus_report():
-                self._emit(k, "bus_spoof", {"what": what, "node": node, "n": n, "total": total})
+        for what, node, n, total in self.hardware.bus_report():
+            self._emit(k, "bus_spoof", {"what": what, "node": node, "n": n, "total": total})
         inbox = self.inbox
         sup, drop, full = inbox.superseded, inbox.dropped, inbox.refused_full
         s0, d0, f0 = self._reported
@@ -672,10 +755,10 @@ class Cycle:
                 disable = cmd == SHUTDOWN
                 state = self.state
                 if state.running or state is _STOPPING:
-                    self._begin_stop(k, "stop" if not disable else "shutdown", disable)
+                    self._begin_stop(k, _SHUTDOWN if disable else _STOP, disable)
                     wait = True
                 elif disable and state is State.BOOTING:
-                    self._quick_stop(k, "shutdown")
+                    self._quick_stop(k, _SHUTDOWN)
                     wait = True
                 elif disable and state is State.QUICK_STOPPED:
                     wait = True  # FAULT once the drives are disabled
@@ -690,7 +773,7 @@ class Cycle:
                     if self.state is not State.QUICK_STOPPED:
                         self._hw_enable()  # from QUICK_STOPPED: once it is FAULT
                         # a re-configuration that failed at once (gimbal_rt.fieldbus): not ok
-                        error = getattr(self.hardware, "enable_error", None)
+                        error = self.hardware.enable_error
                         if error is not None:
                             answer["ok"] = False
                             answer["error"] = error
@@ -730,7 +813,7 @@ class Cycle:
                         "state": self.state.value})
 
     # ------------------------------------------------------------------ controlled stop
-    def _begin_stop(self, k: int, cause: str, disable: bool) -> None:
+    def _begin_stop(self, k: int, cause: Cause, disable: bool) -> None:
         """The reference decelerates from its current state to rest (module docstring)."""
         if self.state is _STOPPING:
             if disable and not self._stop_disable:
@@ -801,6 +884,7 @@ class Cycle:
             self.k = k + 1  # that cycle's slot is spent
         self.errors += 1
         line = f"{type(exc).__name__}: {exc}"[:200]
+        cause = Cause(CauseKind.LOOP_ERROR, f"cycle_error: {line}")
         if k >= self._next_error_k or give_up:
             self._next_error_k = k + max(1, round(1.0 / self.dt))
             text = "".join(traceback.format_exception(exc))[-TRACEBACK_MAX:]
@@ -810,11 +894,11 @@ class Cycle:
         state = self.state
         if state is _STOPPING or give_up:
             self._stop_on = False
-            self._quick_stop(k, f"cycle_error: {line}")  # the stop itself failed
+            self._quick_stop(k, cause)  # the stop itself failed
         elif state.running:
-            self._begin_stop(k, f"cycle_error: {line}", True)
+            self._begin_stop(k, cause, True)
         elif state is State.BOOTING:
-            self._quick_stop(k, f"cycle_error: {line}")
+            self._quick_stop(k, cause)
         if give_up:
             raise exc
 
@@ -832,16 +916,17 @@ class Cycle:
                                  "stall_ms": late * 1e3, "skipped": skipped})
         lim, n = self.spec.overrun_limit, tm.skipped_in_a_row
         if lim is not None and self.state.running and n >= lim and k >= self._grace_k:
-            self._quick_stop(k, f"loop: stalled, {n} cycles missed in a row (the last stall "
-                             f"{late * 1e3:.1f} ms)")
+            self._quick_stop(k, Cause(
+                CauseKind.LOOP_STALLED, f"loop: stalled, {n} cycles missed in a row (the last "
+                f"stall {late * 1e3:.1f} ms)", count=n))
 
-    def _quick_stop(self, k: int, cause: str) -> None:
+    def _quick_stop(self, k: int, cause: Cause) -> None:
         self._stop_on = False
         self.hardware.quick_stop()
         if self.bridged:
             self._end_bridging(k)
         self.cause = cause
-        self._emit(k, "quick_stop", {"cause": cause})
+        self._emit(k, "quick_stop", cause.fields())
         self._replace_pending(k, "quick_stop")
         self._set_state(k, State.QUICK_STOPPED, cause)
 
@@ -859,11 +944,12 @@ class Cycle:
             else:  # walking there, or enabled with an axis's TPDO1 still to come
                 cause = self._health()
                 if cause is not None:
+                    cause = _as_cause(cause)
                     self._enable_failed(k, cause)
                     self._set_state(k, State.FAULT, cause)
         elif state is State.QUICK_STOPPED:
-            # optional (gimbal_rt.fieldbus): every power stage off, the stop ramps ended
-            if not hw.enabled and getattr(hw, "disabled", True):
+            # every power stage off, the stop ramps ended (gimbal_rt.hardware)
+            if not hw.enabled and hw.disabled:
                 self._set_state(k, State.FAULT, self.cause)
                 if self._enable_wanted:
                     self._hw_enable()
@@ -873,14 +959,14 @@ class Cycle:
                 if self._can_arm():
                     self._emit(k, "enabled", {})
                     self._arm(k)
-            elif self._enable_pending or cause != self.cause:
-                self._enable_failed(k, cause)
+            elif self._enable_pending or _as_cause(cause) != self.cause:
+                self._enable_failed(k, _as_cause(cause))
 
-    def _enable_failed(self, k: int, cause: str) -> None:
+    def _enable_failed(self, k: int, cause: Cause) -> None:
         """The enable asked did not take (or the cause changed meanwhile): said once."""
         self._enable_pending = False
         self.cause = cause
-        self._emit(k, "enable_failed", {"cause": cause})
+        self._emit(k, "enable_failed", cause.fields())
         if self._pending:
             self._resolve(k, ("fault_reset", "enable"), f"enable failed: {cause}")
 
@@ -903,11 +989,10 @@ class Cycle:
         self._enable_wanted = False
         self._enable_pending = False
         self.cause = None
-        set_quantum = getattr(self.controller, "set_torque_quantum", None)
-        if set_quantum is not None:
-            # read now: a fieldbus knows its drives' torque resolution once they are up
-            qt = self.hardware.torque_quantum
-            set_quantum(qt if qt is not None and all(x > 0.0 for x in qt) else None)
+        # read now: a fieldbus knows its drives' torque resolution once they are up
+        qt = self.hardware.torque_quantum
+        self.controller.set_torque_quantum(
+            qt if qt is not None and all(x > 0.0 for x in qt) else None)
         if not self._armed:  # the first hold: its first cycles' timing counted, not a stop
             self._grace_k = k + math.ceil(self.spec.overrun_grace / self.dt - 1e-9)
         if not self._armed and self.spec.q0 is not None:
@@ -922,7 +1007,7 @@ class Cycle:
             pose = tuple(min(max(pose[i], cfg.joint_ranges[i][0]), cfg.joint_ranges[i][1])
                          for i in range(3))  # type: ignore[assignment]
         self.controller.reset(pose, _ZERO3, hold=self.feedforward is None)
-        ipd = getattr(self.controller, "ipd", None)
+        ipd = self.controller.ipd
         if self.feedforward is not None and ipd is not None:
             # the tracking form (P on q - r, r = pose): its first torque is the feed-forward's
             # hold of the pose alone, as the I-PD form's is the integrators' (bumpless)

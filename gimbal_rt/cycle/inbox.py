@@ -27,8 +27,9 @@ Under load (a goal flood):
   newest goal always. Goals with a ticket, queued goals and commands are not paced. While it
   holds such a goal (:attr:`GoalInbox.replace_pending`) the cycle pulls nothing from the source
   (the puts behind would only coalesce into it): under a flood it parses payloads in two
-  cycles of every 20 (taking one, then the next one to hold), not in every cycle (measured:
-  four payloads a cycle moved compute p50 from 75 to 130 us). What a polled put behind the held
+  cycles of every 20 (taking one, then the next one to hold), not in every cycle (parsing
+  payloads every cycle doubles the cycle's compute time: docs/benchmarks.md "Figures behind
+  the code"). What a polled put behind the held
   goal asks for (a queued goal, a malformed payload to refuse) waits until it is taken;
 - ``counts()``: these counters (the cycle puts them in its status and reports them as one
   aggregated event per second at most).

@@ -14,15 +14,21 @@ state``.
   compute time and bus wait of the cycle (0 under a clock that does not time, e.g. lockstep
   sim, which keeps records deterministic to the bit);
 - ``state``: the lifecycle code (gimbal_rt.cycle.lifecycle.STATE_CODES).
-Readers find columns by name through FIELDS, never by position. Must not write files.
+Readers find columns by name through FIELDS, never by position; the writer too
+(:func:`row_builder`: the row's tuple made from FIELDS, in its order, from one expression per
+column named by field). Must not write files.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["COLUMNS", "FIELDS", "NCOL", "CycleRecord", "column_index", "field_slice"]
+__all__ = ["COLUMNS", "FIELDS", "NCOL", "CycleRecord", "column_index", "field_slice",
+           "row_builder"]
 
 FIELDS: tuple[tuple[str, int], ...] = (
     ("cycle", 1), ("t", 1), ("q_ref", 3), ("q_meas", 3), ("qd_meas", 3), ("q_hat", 3),
@@ -48,6 +54,34 @@ def field_slice(name: str) -> slice | int:
     except KeyError:
         raise KeyError(f"unknown record field {name!r}; fields: "
                        f"{', '.join(n for n, _ in FIELDS)}") from None
+
+
+def row_builder(args: Sequence[str], sources: Mapping[str, Sequence[str]],
+                prelude: Sequence[str] = ()) -> Callable[..., tuple[float, ...]]:
+    """A function of ``args`` returning the row: one tuple in FIELDS' order, each field's
+    columns the Python expressions ``sources[name]`` (after the ``prelude`` statements).
+
+    Made once (the cycle does it at construction): the row is then one tuple expression, as
+    cheap as one written by hand, and its order cannot drift from FIELDS. ValueError naming
+    the field where ``sources`` lacks one of FIELDS, has one more, or has the wrong width."""
+    names = [n for n, _ in FIELDS]
+    extra = sorted(set(sources) - set(names))
+    if extra:
+        raise ValueError(f"row: {extra[0]!r} is not a record field (FIELDS: {', '.join(names)})")
+    cols = []
+    for name, width in FIELDS:
+        if name not in sources:
+            raise ValueError(f"row: no source for record field {name!r}")
+        exprs = list(sources[name])
+        if len(exprs) != width:
+            raise ValueError(f"row: field {name!r} is {width} wide, {len(exprs)} given")
+        cols.extend(exprs)
+    body = "".join(f"    {line}\n" for line in prelude)
+    src = f"def row({', '.join(args)}):\n{body}    return ({', '.join(cols)},)\n"
+    scope: dict[str, Any] = {}
+    exec(compile(src, "<gimbal_rt.cycle.record row>", "exec"), scope)  # noqa: S102
+    fn: Callable[..., tuple[float, ...]] = scope["row"]
+    return fn
 
 
 def column_index(column: str) -> int:

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gimbal_rt.fieldbus.master import Cia402Master, FrameTap
+from gimbal_rt.hardware import Cause
 
 __all__ = ["FieldbusHardware"]
 
@@ -32,6 +33,10 @@ __all__ = ["FieldbusHardware"]
 class FieldbusHardware:
     """``read`` sends SYNC and collects the TPDO1s; ``write`` sends the RPDO torques (CST) and
     ``write_positions`` the RPDO position targets (CSP)."""
+
+    #: The fault-free sensors: a simulation's (gimbal_rt.sim.hardware sets them), else none.
+    q_clean: list[float] | None = None
+    qd_clean: list[float] | None = None
 
     def __init__(self, master: Cia402Master,
                  truth: Callable[[], tuple[float, ...]] | None = None) -> None:
@@ -61,7 +66,7 @@ class FieldbusHardware:
     def truth(self) -> tuple[float, ...] | None:
         return self._truth() if self._truth is not None else None
 
-    def health(self) -> str | None:
+    def health(self) -> Cause | None:
         return self.master.health()
 
     def quick_stop(self) -> None:

@@ -1,7 +1,8 @@
 """Sensor fault-tolerant control (thesis ch. 5): observers, fault estimation, virtual sensors.
 
-``observer`` (Luenberger observers, exact discretisation), ``estimators`` (RLS with forgetting
-and the Eq 5.5 pseudo-inverse), ``pipeline`` (the final scheme of Fig 5.15 for the three axes).
+``observer`` (Luenberger observers, exact discretisation), ``estimators`` (RLS with forgetting,
+the Eq 5.5 pseudo-inverse and the model-free kinematic estimator), ``pipeline`` (the final
+scheme of Fig 5.15 for the three axes).
 Nothing here computes torques or touches a bus.
 """
 

@@ -6,8 +6,10 @@ Owns the two estimators of (gamma, f) from pairs (x, y) = (fault-free estimate, 
   form with an information floor so that it cannot wind up when the axis does not move;
 - :class:`FaultPinv`: the sliding-window Moore-Penrose solution of Eq 5.5 (window n + 1), kept
   for the comparison the thesis makes (Section 5.1) and nothing else.
-Both take one sample per update and are scalar float code (no allocation). Must not know about
-observers, sensors or the controller.
+Both take one sample per update and are scalar float code (no allocation). And
+:class:`KinematicFault`, not in the thesis: both sensors of one axis from the raw readings alone
+(q' = qd and the onset's continuity), no fault-free estimate needed, so no model either (see
+its docstring). Must not know about observers, sensors or the controller.
 
 Why the information floor (thesis Fig 5.20: without excitation the gamma estimate wanders):
 ordinary RLS with forgetting keeps P = R^-1 and, when the regressor (x, 1) stops changing, the
@@ -349,79 +351,86 @@ def _solve3(a11: float, a12: float, a13: float, a22: float, a23: float, a33: flo
 
 
 class KinematicFault:
-    """Both sensors of one axis, (gamma_q, f_q, gamma_qd, f_qd), from kinematics first.
+    """Both sensors of one axis, (gamma_q, f_q, gamma_qd, f_qd), from kinematics only.
 
-    Plant-independent part (q' = qd, and the velocity is a count difference over the cycle):
-    from an onset (anchor a: raw reading y_a, trusted position q_a) the raw position increment
-    z_k = y_q,k - y_a is regressed on the integrated raw velocity S_k = sum dt y_qd, the time
-    T_k since the anchor and 1:
+    What holds on every plant is q' = qd, and the velocity reading is a count difference over
+    the cycle. From an onset (the caller's: the kinematic residual rose; anchor a = the last
+    cycle whose residual was quiet or before it jumped, with raw position y_a, trusted position q_a,
+    velocity v_a and acceleration a_a fitted on the trusted virtual sensor before it), the raw
+    position increment z_k = y_q,k - y_a is regressed on the integrated raw velocity S_k =
+    sum dt y_qd, the time T_k since the anchor and 1 (growing window: a fault is constant until
+    the next change, which is a new onset):
 
-        z_k = rho S_k + c T_k + J,   rho = gamma_q / gamma_qd,  f_qd = -c / rho,  J: the jump
+        z_k = rho S_k + c T_k + J,   rho = gamma_q / gamma_qd,  f_qd = -c / rho
 
-    (growing window: a fault is constant until the next change; a prior ``rho_info`` keeps rho
-    at its previous value until the axis has moved). That leaves one unknown, the common scale
-    s = gamma_qd (then gamma_q = s rho and f_q = y_a + J - s rho q_a, the onset's continuity).
-    The scale is chosen from two plant-independent hypotheses, "the velocity gain did not
-    change" (s = previous gamma_qd) and "the position gain did not change" (s = previous
-    gamma_q / rho), by the dynamics: a model a = th_u u + th_v v + th_g g + th_0 of this axis,
-    fitted (RLS, ``dyn_memory`` samples of ``decimation`` cycles) on the trusted sensors
-    while nothing is suspected, i.e. the plant's own dynamics, not the controller's model; the
-    hypothesis whose accelerations it explains better wins once the episode has
-    ``dyn_min`` samples of excitation. Until then the velocity-gain hypothesis holds.
+    and the onset's continuity (the true q does not jump) gives f_q = y_a + J - gamma_q q_a.
+    One unknown is left, the common scale (gamma_q given rho), chosen in this order:
 
-    Guard: an estimate outside ``gamma_bounds`` falls back to the raw sensors (1, 0, 1, 0)
-    for the rest of the episode (``fallbacks`` counts it). Estimates within (``snap_gamma``,
-    ``snap_q``, ``snap_qd``) of the healthy sensor are the healthy sensor. Scalar float code,
-    O(1) per cycle except at an onset (one pass over the ring of ``ring`` cycles).
+    - healthy: rho ~ 1, f_qd ~ 0 and y_a + J ~ q_a: the healthy sensor (1, 0, 1, 0);
+    - onset while moving (|v_a| >= ``moving``): the position continuity over the first
+      ``window`` cycles, z = gamma_q (v_a T + a_a T^2 / 2) + J, gives gamma_q itself; the
+      hypotheses "velocity gain 1" (gamma_q = rho) or "position gain 1" (gamma_q = 1) are
+      taken when within ``tol_cont`` of it, else that gamma_q (all four changed);
+    - onset at rest: minimum-cardinality diagnosis between "velocity gain 1" (gamma_q = rho,
+      f_q = y_a + J - rho q_a) and "position gain 1" (gamma_q = 1, f_q = y_a + J - q_a),
+      counting the parameters off nominal beyond (``tol_gain``, ``tol_q``); on a tie the
+      last-known position gain is kept (gamma_q as before the onset).
+
+    Until the axis has moved enough for rho (``excitation``: the integrated velocity's spread
+    not explained by T and 1, rad^2 x samples), rho stays near its last-known value (prior
+    ``rho_info``) and gamma_q is the last-known one; for the first ``window`` cycles the
+    virtual sensors are the continuity's extrapolation q_a + v_a T + a_a T^2 / 2, v_a + a_a T
+    (no jump reaches the controller; at rest: the anchor itself).
+
+    An estimate outside ``gamma_bounds`` falls back to the raw sensors (1, 0, 1, 0) for the
+    rest of the episode (``fallbacks`` counts it); estimates within (``snap_gamma``,
+    ``snap_q``, ``snap_qd``) of healthy are healthy. Scalar float code on preallocated moments
+    and ring; O(1) per cycle except at an onset (one pass over the ring of ``ring`` cycles).
     """
 
-    __slots__ = ("gq", "fq", "gv", "fv", "episodes", "fallbacks", "open", "age", "_dt", "_ring",
-                 "_ry", "_rv", "_rk", "_rq", "_ri", "_n", "_ya", "_qa", "_S", "_T",
-                 "_rho0", "_gq0", "_gv0", "_lr", "gmin", "gmax", "_snap", "_dec", "_dn", "_by",
-                 "_bu", "_bg", "_pv", "_pu", "_pg", "_have", "_th", "_R", "_dlam", "_dth",
-                 "_dm", "dyn_min", "_fb", "rho", "scale_choice", "_dth_set", "_quiet_gate", "_km",
-                 "_dr", "_nl", "dyn_learn", "dyn_ratio")
+    __slots__ = ("gq", "fq", "gv", "fv", "episodes", "fallbacks", "open", "age", "rho",
+                 "choice", "identified", "_dt", "_ring", "_ry", "_rv", "_rk", "_rq", "_ri",
+                 "_n", "_ya", "_qa", "_qh", "_va", "_aa", "_S", "_T", "_km", "_wm", "_gc", "_jc",
+                 "_fvc", "_moving", "_gq0", "_gv0", "_rho0", "_lr", "_W", "_E", "_tg", "_tq",
+                 "_tv", "_tc", "_th", "_sz", "_vmin", "gmin", "gmax", "_snap", "_dec", "_fb",
+                 "_quiet_gate", "_prior")
 
     def __init__(self, dt: float, gamma_bounds: tuple[float, float] = (0.1, 10.0),
-                 rho_info: float = 1e-4, ring: int = 128, snap_gamma: float = 0.03,
-                 snap_q: float = 0.012, snap_qd: float = 0.03, decimation: int = 10,
-                 dyn_memory: float = 200.0, dyn_min: int = 30, quiet_gate: float = 1e-4,
-                 dyn_learn: int = 200, dyn_ratio: float = 0.5) -> None:
+                 rho_info: float = 1e-6, ring: int = 512, window: int = 50,
+                 prior: int = 250,
+                 excitation: float = 4e-6, tol_gain: float = 0.01, tol_q: float = 5e-4,
+                 tol_cont: float = 0.05, moving: float = 0.04, snap_gamma: float = 0.01,
+                 snap_q: float = 5e-4, snap_qd: float = 0.01, decimation: int = 10,
+                 quiet_gate: float = 1e-4, healthy_q: float = 0.012,
+                 noise: float = 3e-5) -> None:
         lo, hi = gamma_bounds
         if not 0.0 < lo < 1.0 < hi:
             raise ValueError(f"ftc gamma bounds: expected 0 < lo < 1 < hi, got {gamma_bounds}")
-        if not (dt > 0.0 and rho_info > 0.0 and ring >= 2 and decimation >= 1
-                and dyn_memory > 1.0 and dyn_min >= 1 and quiet_gate > 0.0):
+        if not (dt > 0.0 and rho_info > 0.0 and ring >= 2 and 1 <= window < ring
+                and excitation > 0.0 and decimation >= 1 and quiet_gate > 0.0
+                and tol_gain > 0.0 and tol_q > 0.0 and tol_cont > 0.0 and moving > 0.0):
             raise ValueError("ftc kinematic estimator: expected positive settings")
         self._dt = float(dt)
         self.gmin, self.gmax = float(lo), float(hi)
         self._lr = float(rho_info)
         self._ring = int(ring)
+        self._prior = int(prior)
         self._ry = [0.0] * ring
         self._rv = [0.0] * ring
         self._rk = [0.0] * ring
         self._rq = [0.0] * ring
+        self._W = int(window)
+        self._E = float(excitation)
+        self._tg, self._tq, self._tc = float(tol_gain), float(tol_q), float(tol_cont)
+        self._tv = float(snap_qd)
+        self._vmin = float(moving)
+        self._th = float(healthy_q)
+        self._sz = float(noise)
         self._snap = (float(snap_gamma), float(snap_q), float(snap_qd))
         self._dec = int(decimation)
-        self._dlam = 1.0 - 1.0 / float(dyn_memory)
-        self.dyn_min = int(dyn_min)
-        self.dyn_learn = int(dyn_learn)
-        self.dyn_ratio = float(dyn_ratio)
         self._quiet_gate = float(quiet_gate)
-        self._th = [0.0, 0.0, 0.0, 0.0]
-        self._R = [0.0] * 10
-        self._dth = [0.0, 0.0, 0.0, 0.0]
-        self._dr = [0.0] * 4
         self._km = [0.0] * 9
-        self._dm = [0.0] * 6
-        self._nl = 0
-        self.gq = self.gv = 1.0
-        self.fq = self.fv = 0.0
-        self.episodes = self.fallbacks = 0
-        self.open = False
-        self.age = 0
-        self.rho = 1.0
-        self.scale_choice = 0
+        self._wm = [0.0] * 8
         self.reset()
 
     def reset(self) -> None:
@@ -429,87 +438,28 @@ class KinematicFault:
         self.fq = self.fv = 0.0
         self.episodes = self.fallbacks = 0
         self.open = False
+        self.identified = False
         self.age = 0
-        self._ri = self._n = 0
-        self._ya = self._qa = self._S = self._T = 0.0
-        self._rho0 = self._gq0 = self._gv0 = 1.0
         self.rho = 1.0
-        self.scale_choice = 0
+        self.choice = 0
+        self._ri = self._n = 0
+        self._ya = self._qa = self._qh = self._va = self._aa = self._S = self._T = 0.0
+        self._gc = self._jc = self._fvc = 0.0
+        self._moving = False
+        self._gq0 = self._gv0 = self._rho0 = 1.0
         self._fb = False
-        self._dn = 0
-        self._by = self._bu = self._bg = 0.0
-        self._pv = self._pu = self._pg = 0.0
-        self._have = False
-        for i in range(4):
-            self._th[i] = 0.0
-            self._dth[i] = 0.0
-        for i in range(10):
-            self._R[i] = 0.0
-        for i in range(4):
-            self._dr[i] = 0.0
         for i in range(9):
             self._km[i] = 0.0
-        for i in range(6):
-            self._dm[i] = 0.0
-        self._nl = 0
-        self._dth_set = False
+        for i in range(8):
+            self._wm[i] = 0.0
 
-    # -- the plant's own dynamics, learnt on trusted sensors ------------------------------
-    def _learn(self, a: float, u: float, v: float, g: float) -> None:
-        """RLS step (information form, 4 regressors) of a = th . (u, v, g, 1)."""
-        lam = self._dlam
-        R = self._R
-        phi = (u, v, g, 1.0)
-        # R packed upper triangle: (00, 01, 02, 03, 11, 12, 13, 22, 23, 33); rhs in _dr
-        idx = 0
-        for i in range(4):
-            for j in range(i, 4):
-                R[idx] = lam * R[idx] + phi[i] * phi[j]
-                idx += 1
-        m = self._dr
-        for i in range(4):
-            m[i] = lam * m[i] + phi[i] * a
-        self._nl += 1
-
-    def _solve_dyn(self) -> bool:
-        """th from the learnt moments (Gaussian elimination with a tiny ridge)."""
-        R = self._R
-        full = [[0.0] * 5 for _ in range(4)]
-        idx = 0
-        for i in range(4):
-            for j in range(i, 4):
-                full[i][j] = full[j][i] = R[idx]
-                idx += 1
-        for i in range(4):
-            full[i][i] += 1e-9 * (1.0 + full[i][i])
-            full[i][4] = self._dr[i]
-        for c in range(4):
-            p = max(range(c, 4), key=lambda r: abs(full[r][c]))
-            if full[p][c] == 0.0:
-                return False
-            full[c], full[p] = full[p], full[c]
-            for r in range(c + 1, 4):
-                f = full[r][c] / full[c][c]
-                for j in range(c, 5):
-                    full[r][j] -= f * full[c][j]
-        x = [0.0] * 4
-        for c in range(3, -1, -1):
-            x[c] = (full[c][4] - sum(full[c][j] * x[j] for j in range(c + 1, 4))) / full[c][c]
-        for i in range(4):
-            if not math.isfinite(x[i]):
-                return False
-            self._dth[i] = x[i]
-        return True
-
-    # -- per cycle --------------------------------------------------------------------------
-    def step(self, yq: float, yv: float, u: float, g: float, vq: float, kr: float,
-             onset: bool, pending: bool = False) -> bool:
-        """One cycle: raw readings, the torque over the cycle, the model's gravity acceleration
-        at the virtual position ``vq`` (0 where none), the kinematic residual ``kr`` under the
-        current estimates; ``onset``: the caller says a change is to be explained (opens an
-        episode anchored before the residual rose); ``pending``: a change may be starting, so
-        the fit holds (it must not absorb a new fault). Returns True when the estimates
-        changed."""
+    def step(self, yq: float, yv: float, vq: float, kr: float, onset: bool,
+             pending: bool = False) -> bool:
+        """One cycle: raw readings, the virtual position ``vq`` under the current estimates,
+        the kinematic residual ``kr`` under them; ``onset``: the caller says a change is to be
+        explained (opens an episode anchored before the residual rose; a new onset within an
+        episode re-anchors); ``pending``: a change may be starting, so the fit holds. Returns
+        True when the estimates changed."""
         ring = self._ring
         i = self._ri
         self._ry[i] = yq
@@ -519,52 +469,27 @@ class KinematicFault:
         self._ri = (i + 1) % ring
         if self._n < ring:
             self._n += 1
-        # Block means for the dynamics (raw velocity, torque, gravity).
-        self._by += yv
-        self._bu += u
-        self._bg += g
-        self._dn += 1
-        if self._dn == self._dec:
-            inv = 1.0 / self._dec
-            v, uu, gg = self._by * inv, self._bu * inv, self._bg * inv
-            self._by = self._bu = self._bg = 0.0
-            self._dn = 0
-            if self._have:
-                a_raw = (v - self._pv) / (self._dec * self._dt)
-                um, vm, gm = 0.5 * (uu + self._pu), 0.5 * (v + self._pv), 0.5 * (gg + self._pg)
-                if not self.open:
-                    # trusted: learn the plant's acceleration on the virtual sensors
-                    self._learn(a_raw / self.gv, um, (vm - self.fv) / self.gv, gm)
-                elif self._dth_set:
-                    th = self._dth
-                    nk = a_raw - th[1] * vm
-                    pk = th[0] * um + th[2] * gm + th[3]
-                    dm = self._dm
-                    dm[0] += nk * nk
-                    dm[1] += nk
-                    dm[2] += nk * pk
-                    dm[3] += pk
-                    dm[4] += pk * pk
-                    dm[5] += 1.0
-            self._pv, self._pu, self._pg = v, uu, gg
-            self._have = True
-        changed = False
         if onset:
             self._open_episode()
-            changed = True
         elif not self.open:
             return False
         self.age += 1
-        self._S += self._dt * yv
-        self._T += self._dt
-        z = yq - self._ya
-        S, T = self._S, self._T
-        m = self._m_add(S, T, z)
-        if (self.age % self._dec == 0 or onset) and not pending:
-            changed = self._estimate(m) or changed
-        return changed
+        self._advance(yq, yv)
+        if pending and not onset:
+            return False
+        if self.age <= self._W:
+            return self._hold(yq, yv)
+        if self.age % self._dec == 0 or self.age == self._W + 1:
+            return self._estimate()
+        return False
 
-    def _m_add(self, S: float, T: float, z: float) -> list[float]:
+    def _advance(self, yq: float, yv: float) -> None:
+        """Add this cycle's sample to the episode's moments."""
+        dt = self._dt
+        self._S += dt * yv
+        self._T += dt
+        S, T = self._S, self._T
+        z = yq - self._ya
         m = self._km
         m[0] += S * S
         m[1] += S * T
@@ -575,95 +500,194 @@ class KinematicFault:
         m[6] += S * z
         m[7] += T * z
         m[8] += z
-        return m
+        if self.age <= self._W:
+            # the continuity window: z = gamma_q D + J, D the trusted extrapolation
+            D = self._va * T + 0.5 * self._aa * T * T
+            w = self._wm
+            w[0] += D * D
+            w[1] += D
+            w[2] += 1.0
+            w[3] += D * z
+            w[4] += z
+            w[5] = D
+            w[6] = S
+            w[7] = T
 
     def _open_episode(self) -> None:
-        ring = self._ring
-        n = self._n
+        ring, n, ri = self._ring, self._n, self._ri
         # Anchor: the most recent cycle (before this one) whose residual was quiet.
+        # A jump of the residual from one cycle to the next marks the onset as well: before
+        # it the residual may be non-zero (the previous fault's estimate while it converged).
         back = 1
         qg = self._quiet_gate
+        jg = 10.0 * qg
         while back < n - 1:
-            j = (self._ri - 1 - back) % ring
-            if -qg < self._rk[j] < qg:
+            j = (ri - 1 - back) % ring
+            d = self._rk[(j + 1) % ring] - self._rk[j]
+            if -qg < self._rk[j] < qg or d > jg or d < -jg:
                 break
             back += 1
-        j = (self._ri - 1 - back) % ring
-        self._ya = self._ry[j]
-        self._qa = self._rq[j]
-        self._rho0 = self.gq / self.gv
+        ja = (ri - 1 - back) % ring
+        # The trusted motion at the anchor: q_a + v_a t + a_a t^2 / 2 fitted on the virtual
+        # sensor over the cycles before it (least squares, t <= 0).
+        p = min(self._prior, n - back - 1)
+        s1 = st = stt = sttt = stttt = sy = sty = stty = 0.0
+        dt = self._dt
+        for b in range(p):
+            j = (ja - b) % ring
+            t = -b * dt
+            y = self._rq[j] - self._rq[ja]
+            t2 = t * t
+            s1 += 1.0
+            st += t
+            stt += t2
+            sttt += t2 * t
+            stttt += t2 * t2
+            sy += y
+            sty += t * y
+            stty += t2 * y
+        sol = _solve3(s1, st, 0.5 * stt, stt, 0.5 * sttt, 0.25 * stttt, sy, sty, 0.5 * stty) \
+            if p >= 8 else None
+        if sol is not None and all(math.isfinite(x) for x in sol):
+            q0, va, aa = sol
+        else:
+            q0, va, aa = 0.0, 0.0, 0.0
+        self._ya = self._ry[ja]
+        self._qa = self._rq[ja] + q0
+        self._qh = self._rq[ja]
+        self._va, self._aa = va, aa
+        self._moving = va > self._vmin or va < -self._vmin
         self._gq0, self._gv0 = self.gq, self.gv
+        self._rho0 = self.gq / self.gv
+        self.rho = self._rho0
         self.episodes += 1
         self.open = True
-        self.age = 0
+        self.identified = False
         self._fb = False
-        self.scale_choice = 1
-        # the plant's dynamics as learnt so far (frozen over the episode)
-        self._dth_set = self._nl >= self.dyn_learn and self._solve_dyn()
-        for k in range(6):
-            self._dm[k] = 0.0
-        m = self._km
+        self.choice = 0
+        self._gc = self._jc = self._fvc = 0.0
         for k in range(9):
-            m[k] = 0.0
+            self._km[k] = 0.0
+        for k in range(8):
+            self._wm[k] = 0.0
+        self._S = self._T = 0.0
         # the samples since the anchor (the current one is added by step)
-        S = T = 0.0
+        self.age = 0
         for b in range(back - 1, 0, -1):
-            jj = (self._ri - 1 - b) % ring
-            S += self._dt * self._rv[jj]
-            T += self._dt
-            self._m_add(S, T, self._ry[jj] - self._ya)
-        self._S, self._T = S, T
-        self.age = back - 1
+            jj = (ri - 1 - b) % ring
+            self.age += 1
+            self._advance(self._ry[jj], self._rv[jj])
 
-    def _estimate(self, m: list[float]) -> bool:
+    def _set(self, gq: float, fq: float, gv: float, fv: float) -> bool:
+        changed = (gq, fq, gv, fv) != (self.gq, self.fq, self.gv, self.fv)
+        self.gq, self.fq, self.gv, self.fv = gq, fq, gv, fv
+        return changed
+
+    def _hold(self, yq: float, yv: float) -> bool:
+        """The first ``window`` cycles: the virtual sensors are the trusted extrapolation at
+        the last-known gains (no jump reaches the controller)."""
+        T = self._T
+        D = self._va * T + 0.5 * self._aa * T * T
+        gq, gv = self._gq0, self._gv0
+        # from the last virtual position the controller saw (the smooth fit's intercept
+        # differs from it by up to a count: a step the P term would turn into a kick)
+        fq = yq - gq * (self._qh + D)
+        # the velocity too (a wrong velocity gain in the loop would change the D term's gain
+        # and the plant's course, which the continuity window measures)
+        fv = yv - gv * (self._va + self._aa * T)
+        if self.age == self._W and self._moving:
+            w = self._wm
+            det = w[0] * w[2] - w[1] * w[1]
+            if det > 0.0 and w[0] > 0.0:
+                self._gc = (w[2] * w[3] - w[1] * w[4]) / det
+                self._jc = (w[0] * w[4] - w[1] * w[3]) / det
+                if self._gc > 0.0:
+                    # velocity gain as last known until rho is identified
+                    self._fvc = (w[6] - gv * w[5]) / w[7]
+                else:
+                    self._gc = 0.0
+        return self._set(gq, fq, gv, fv)
+
+    def _estimate(self) -> bool:
+        m = self._km
         lr = self._lr
         eps = 1e-12
-        sol = _solve3(m[0] + lr, m[1], m[2], m[3] + eps, m[4], m[5] + eps,
-                      m[6] + lr * self._rho0, m[7], m[8])
+        # excitation of rho: the spread of S not explained by T and 1 (Schur complement)
+        d2 = m[3] * m[5] - m[4] * m[4]
+        d3 = (m[0] * d2 - m[1] * (m[1] * m[5] - m[4] * m[2])
+              + m[2] * (m[1] * m[4] - m[3] * m[2]))
+        exc = d3 / d2 if d2 > 0.0 else 0.0
+        if exc >= self._E and not self.identified:
+            self.identified = True
+        if self.identified:
+            sol = _solve3(m[0] + lr, m[1], m[2], m[3] + eps, m[4], m[5] + eps,
+                          m[6] + lr * self._rho0, m[7], m[8])
+        else:
+            # rho as last known until the axis has moved: z - rho0 S = c T + J
+            r0 = self._rho0
+            d2e = (m[3] + eps) * (m[5] + eps) - m[4] * m[4]
+            b1, b2 = m[7] - r0 * m[1], m[8] - r0 * m[2]
+            sol = (r0, ((m[5] + eps) * b1 - m[4] * b2) / d2e,
+                   ((m[3] + eps) * b2 - m[4] * b1) / d2e) if d2e > 0.0 else None
         if sol is None:
             return False
         rho, c, jump = sol
-        if not (math.isfinite(rho) and rho > 0.0):
+        if not (math.isfinite(rho) and rho > 0.0 and math.isfinite(c) and math.isfinite(jump)):
             return self._fallback()
-        self.rho = rho
+        y0 = self._ya + jump
+        qa = self._qa
         fv = -c / rho
-        # Scale hypotheses: the velocity gain unchanged, or the position gain unchanged.
-        s1 = self._gv0
-        s2 = self._gq0 / rho
-        s = s2 if self.scale_choice == 2 else s1
-        dm = self._dm
-        if self._dth_set and dm[5] >= self.dyn_min and abs(s2 - s1) > 1e-3 * s1:
-            th_v = self._dth[1]
-            # residual of hypothesis s: (n + th_v fv) / s - p, summed squares by moments
-            smm = dm[0] + 2.0 * th_v * fv * dm[1] + th_v * th_v * fv * fv * dm[5]
-            smp = dm[2] + th_v * fv * dm[3]
-            spp = dm[4]
-            j1 = smm / (s1 * s1) - 2.0 * smp / s1 + spp
-            j2 = smm / (s2 * s2) - 2.0 * smp / s2 + spp
-            # a clear win only (the learnt dynamics are not exact): else the choice holds
-            if self.scale_choice == 2 and not j1 < self.dyn_ratio * j2:
-                s = s2
-            elif j2 < self.dyn_ratio * j1:
-                s = s2
-            self.scale_choice = 2 if s == s2 else 1
-        gv = s
-        gq = s * rho
-        fq = self._ya + jump - gq * self._qa
+        tg, tq = self._tg, self._tq
+        if self._gc > 0.0 and not self.identified:
+            # moving onset: the position continuity's gain, the velocity gain as last known
+            gq = self._gc
+            gv = self._gv0
+            self.rho = gq / gv
+            return self._finish(gq, self._ya + self._jc - gq * qa, gv, self._fvc, 3)
+        self.rho = rho
+        th = self._th
+        # beyond noise: the rho fit's own uncertainty (3 sigma) widens the tolerances
+        drho = 3.0 * self._sz / math.sqrt(exc) if exc > 0.0 else 1.0
+        tg = tg if tg > drho else drho
+        if (-self._tv <= fv <= self._tv and -th <= y0 - qa <= th and (
+                (self.identified and -tg <= rho - 1.0 <= tg) or (
+                not self.identified and self._gc == 0.0))):
+            return self._finish(1.0, 0.0, 1.0, 0.0, 4)
+        if not self.identified:
+            gq, choice = self._gq0, 0
+        elif self._gc > 0.0:
+            ga, gb, gc = rho, 1.0, self._gc
+            da, db = abs(gc - ga), abs(gc - gb)
+            if da <= db and da <= self._tc * ga:
+                gq, choice = ga, 1
+            elif db <= self._tc:
+                gq, choice = gb, 2
+            else:
+                gq, choice = gc, 3
+        else:
+            na = (abs(rho - 1.0) > tg) + (abs(y0 - rho * qa) > tq + drho * abs(qa))
+            nb = (abs(1.0 / rho - 1.0) > tg) + (abs(y0 - qa) > tq)
+            if na < nb:
+                gq, choice = rho, 1
+            elif nb < na:
+                gq, choice = 1.0, 2
+            else:
+                gq, choice = self._gq0, 5
+        return self._finish(gq, y0 - gq * qa, gq / rho, fv, choice)
+
+    def _finish(self, gq: float, fq: float, gv: float, fv: float, choice: int) -> bool:
         if not (self.gmin <= gq <= self.gmax and self.gmin <= gv <= self.gmax):
             return self._fallback()
         sg, sq, sv = self._snap
         if abs(gq - 1.0) <= sg and abs(gv - 1.0) <= sg and abs(fq) <= sq and abs(fv) <= sv:
             gq, fq, gv, fv = 1.0, 0.0, 1.0, 0.0
         self._fb = False
-        changed = (gq, fq, gv, fv) != (self.gq, self.fq, self.gv, self.fv)
-        self.gq, self.fq, self.gv, self.fv = gq, fq, gv, fv
-        return changed
+        self.choice = choice
+        return self._set(gq, fq, gv, fv)
 
     def _fallback(self) -> bool:
         """The run-away guard: the raw sensors."""
         if not self._fb:
             self.fallbacks += 1
             self._fb = True
-        changed = (self.gq, self.fq, self.gv, self.fv) != (1.0, 0.0, 1.0, 0.0)
-        self.gq, self.fq, self.gv, self.fv = 1.0, 0.0, 1.0, 0.0
-        return changed
+        return self._set(1.0, 0.0, 1.0, 0.0)

@@ -24,8 +24,11 @@ observers by position-input ones with a disturbance torque learnt while the axis
 Run-away guard (``guard``): an axis whose q_hat was further than ``guard`` from its trusted
 sensor while nothing was suspected (the model's error) falls back to its raw sensors at its
 first fault evidence, as does any axis whose estimate reaches a gamma bound: the estimators
-fitted against such a q_hat run away. ``estimator = "kinematic"`` (option, not usable yet):
-estimators.KinematicFault estimates both sensors of an axis and the loop is on them.
+fitted against such a q_hat run away. ``estimator = "kinematic"`` (option): per axis
+estimators.KinematicFault estimates both sensors from kinematics and the onset's continuity
+(no model), each change of the kinematic residual re-anchoring it, and the loop is on its
+virtual sensors; it compensates the Tables 5.2-5.5 faults on plants that are not the model
+(docs/ftc.md), the observers and RLS estimators then only run alongside.
 
 The velocity observer is fed with the fault-free q_hat, not with the position sensor, so that a
 position fault cannot leak into the velocity estimate (thesis 5.3). Must not compute torques and
@@ -118,7 +121,7 @@ class FtcConfig:
 
     estimator: str = "rls"  # "rls" (thesis' final) | "pinv" (Eq 5.5, comparison) |
     #                         "kinematic" (estimators.KinematicFault: both sensors of an axis
-    #                         from kinematics, the scale from the plant's learnt dynamics)
+    #                         from kinematics and the onset's continuity, plant-independent)
     compensate: bool = False  # the compensated virtual sensor of Eq 5.6-5.8 (comparison)
     memory: float = 0.1  # s, T0 of Eq 5.9 for the position sensors (thesis: lambda 0.9, 100 Hz)
     memory_velocity: float = 0.1  # s, T0 for the velocity sensors
@@ -295,9 +298,7 @@ class FtcAxis:
             self.est_qd = FaultPinv(config.pinv_window, bounds)
         # estimator "kinematic": both sensors from kinematics; est_q / est_qd only carry
         # its estimates (and episode count) to the virtual sensors and the callers
-        self.kinest = (KinematicFault(config.dt, bounds, snap_gamma=config.residual_threshold,
-                                      snap_q=config.snap_position, snap_qd=config.snap_velocity,
-                                      decimation=config.decimation)
+        self.kinest = (KinematicFault(config.dt, bounds, decimation=config.decimation)
                        if config.estimator == "kinematic" else None)
         self._ksettle = round(config.kinematic_settle / config.dt)
         self._kpersist = config.kinematic_persist
@@ -430,8 +431,7 @@ class FtcAxis:
             # a jump (10 x the gate) needs no persistence
             onset = above_k and (not kin.open or (kin.age > self._ksettle and (
                 self._kc >= self._kpersist or kr > 10.0 * kg or kr < -10.0 * kg)))
-            if kin.step(yq, yv, u, self._grav_f(vq), vq, kr, onset,
-                        self._kc > 0 and kin.age > self._ksettle):
+            if kin.step(yq, yv, vq, kr, onset, self._kc > 0 and kin.age > self._ksettle):
                 eq.gamma, eq.offset, ev.gamma, ev.offset = kin.gq, kin.fq, kin.gv, kin.fv
                 vq = (yq - eq.offset) / eq.gamma
                 vv = (yv - ev.offset) / ev.gamma

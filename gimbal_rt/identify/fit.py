@@ -6,7 +6,8 @@ and the torque that acted, offline and zero-phase; every cycle, and the rows fit
 per-axis viscous and Coulomb friction, standard errors from the residual covariance,
 identifiability warnings, a breakaway estimate of the static friction),
 :func:`physical_params` (physical parameters consistent with the identified base ones, the
-nearest to the nominal) and :func:`report` / :func:`params_comment`. Must not move anything
+nearest to the nominal), :func:`link3_on_axis` (the set a controller can be designed on) and
+:func:`report` / :func:`params_comment`. Must not move anything
 or read files (gimbal_rt.identify.cli).
 
 Timing of the samples (docs/design.md "One cycle"): ``q_meas`` of cycle k is the state at
@@ -24,7 +25,7 @@ the stopping joint alone).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.ndimage
@@ -43,7 +44,8 @@ from gimbal_rt.model.params import (
 )
 
 __all__ = ["FitConfig", "Samples", "Filtered", "FitResult", "filtered", "samples", "fit",
-           "physical_params", "report", "params_comment"]
+           "physical_params", "link3_on_axis", "AXIS_SIGMAS", "AXIS_FLOOR", "report",
+           "params_comment"]
 
 FloatArray = NDArray[np.float64]
 
@@ -511,6 +513,31 @@ def physical_params(result: FitResult, nominal: GimbalParams,
     rigid = GimbalParams(links[0], links[1], links[2], viscous=nominal.viscous,
                          gravity=nominal.gravity)
     return with_friction(rigid, fric), mismatch
+
+
+#: Link 3's identified first moments off its axis (mx3, my3) count as zero within this many
+#: standard errors of it, or below AXIS_FLOOR (kg m: 1 mN m of gravity torque at most).
+AXIS_SIGMAS = 3.0
+AXIS_FLOOR = 1e-4
+
+
+def link3_on_axis(params: GimbalParams, result: FitResult) -> GimbalParams:
+    """``params`` with link 3's centre of mass on its axis (its x and y put to 0), the form the
+    controller's model needs (gimbal_rt.model.control: the LPV embedding of Eq 3.10), when the
+    fit does not tell them from zero (:data:`AXIS_SIGMAS`, :data:`AXIS_FLOOR`): a physical set
+    fitted to noise has them of the order of their standard errors. ValueError naming the
+    first moment the data says is off the axis."""
+    ix = {n: r for r, n in enumerate(result.names)}
+    for name in ("mx3", "my3"):
+        if name not in ix:
+            continue  # not a base parameter of its own: nothing measured it
+        v, se = float(result.theta[ix[name]]), float(result.se[ix[name]])
+        if abs(v) > max(AXIS_SIGMAS * se, AXIS_FLOOR):
+            raise ValueError(f"identified {name} = {v:.3g} +- {se:.2g} kg m: link 3's centre of "
+                             "mass is off its axis, and the controller's model (Eq 3.10) needs "
+                             "it on")
+    l3 = params.link3
+    return replace(params, link3=replace(l3, com=(0.0, 0.0, l3.com[2])))
 
 
 # ------------------------------------------------------------------ reporting

@@ -3,7 +3,8 @@
 Owns :class:`ReplayHardware` (a gimbal_rt.hardware.Hardware that plays the logged measured
 inputs back: ``q_meas`` / ``qd_meas`` per cycle, ``fresh`` False over the cycles a logged
 ``bridged`` run covers (the values before it kept, as the hardware keeps them), ``health()``
-the cause of a logged ``quick_stop``, ``enabled`` following the logged state changes, the
+the typed cause of a logged ``quick_stop`` (a stall logged on that cycle too changes nothing:
+only the stall is the wall clock's), ``enabled`` following the logged state changes, the
 logged truth), :func:`spec_from_log` (the CycleSpec rebuilt from the
 metadata by the same functions the run used: gimbal_rt.sim.runner.spec_from_scenario for a
 simulation, gimbal_rt.service.spec.build_spec for the service, whose logged goals and
@@ -19,7 +20,8 @@ records, ``q_ref`` (the targets it sent) first. Logs of ``--bus external`` repla
 others (the measurements came over the bus).
 
 A service log whose run the loop's own timing quick-stopped (deadline misses in a row, a
-stall: cause "loop: ..."): replayed and verified up to the cycle before, and said so
+stall: ``cause_kind`` loop_stalled; in logs before the typed cause, the text "loop: ..."):
+replayed and verified up to the cycle before, and said so
 (``ReplayResult.note``).
 
 Limits (refused with a message): a log that is not the first of a rotated series (the
@@ -45,6 +47,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gimbal_rt.hardware import BusReport, Cause, CauseKind
 from gimbal_rt.log import channels as ch
 from gimbal_rt.log.reader import LogData, LogError, read_log
 
@@ -67,13 +70,34 @@ class ReplayResult:
     note: str | None = None
 
 
+def _loop_stop(data: dict[str, Any]) -> bool:
+    """A quick stop's data names the loop's own timing (kind loop_stalled; logs before the
+    typed cause: the text "loop: ...")."""
+    kind = data.get("cause_kind")
+    if kind is not None:
+        return kind == CauseKind.LOOP_STALLED.value
+    return str(data.get("cause", "")).startswith("loop:")
+
+
+def _logged_cause(data: dict[str, Any]) -> Cause:
+    """The typed cause a logged event carries (kind OTHER where the log has the text only)."""
+    try:
+        kind = CauseKind(data.get("cause_kind", CauseKind.OTHER.value))
+    except ValueError:
+        kind = CauseKind.OTHER
+    node, code, count = (data.get(key) for key in ("node", "code", "count"))
+    return Cause(kind, str(data.get("cause")), node if isinstance(node, int) else None,
+                 code if isinstance(code, int) else None,
+                 count if isinstance(count, int) else None)
+
+
 def _timing_stop(log: LogData) -> tuple[int, str] | None:
     """The first quick stop the loop's own timing caused (deadline misses in a row, a stall:
-    cause "loop: ..."), if any: a wall-clock event, which a lockstep replay cannot re-create."""
+    kind loop_stalled), if any: a wall-clock event, which a lockstep replay cannot re-create."""
     for e in log.events:
-        cause = str((e.get("data") or {}).get("cause", ""))
-        if e["kind"] == "quick_stop" and cause.startswith("loop:"):
-            return int(e["cycle"]), cause
+        data = e.get("data") or {}
+        if e["kind"] == "quick_stop" and _loop_stop(data):
+            return int(e["cycle"]), str(data.get("cause", ""))
     return None
 
 
@@ -117,9 +141,8 @@ class ReplayHardware:
             self._truth = np.hstack((log.field("q"), log.field("qd")))
         self._k0 = int(log.field("cycle")[0]) if log.n else 0
         self._stale: dict[int, set[int]] = {}
-        self._health: dict[int, str] = {}
+        self._health: dict[int, Cause] = {}
         self._enabled_at: list[tuple[int, bool]] = []
-        timing_k = {e["cycle"] for e in log.events if e["kind"] == "timing"}
         runs: dict[int, int] = {}  # axis -> first stale cycle of the run in progress
         k_last = self._k0 + log.n - 1
         for e in log.events:
@@ -136,8 +159,10 @@ class ReplayHardware:
                     self._mark_stale(axis, k_start, k)
                 else:
                     self._mark_stale(axis, k, k + 1)
-            elif kind == "quick_stop" and k not in timing_k:
-                self._health[k] = str(data.get("cause"))
+            elif kind == "quick_stop" and not _loop_stop(data):
+                # a drive's or an operator's stop, also on a cycle that stalled (the stall
+                # only is the wall clock's: the cause is an input like the measurements)
+                self._health[k] = _logged_cause(data)
             elif kind == "state":
                 to, frm = data.get("to"), data.get("from")
                 if to == "fault":
@@ -193,7 +218,7 @@ class ReplayHardware:
             return None
         return tuple(float(x) for x in row)
 
-    def health(self) -> str | None:
+    def health(self) -> Cause | None:
         return self._health.get(self._k)
 
     def quick_stop(self) -> None:
@@ -207,6 +232,21 @@ class ReplayHardware:
 
     def close(self) -> None:
         pass
+
+    # The rest of gimbal_rt.hardware.Hardware: what a log does not replay.
+    q_clean: list[float] | None = None
+    qd_clean: list[float] | None = None
+    enable_error: str | None = None
+    disabled = True  # the logged state changes say when the drives were down
+
+    def idle(self) -> None:
+        pass
+
+    def bus_counts(self) -> dict[str, object] | None:
+        return None
+
+    def bus_report(self) -> list[BusReport]:
+        return []
 
 
 def _logged_requests(log: LogData) -> list[Any]:

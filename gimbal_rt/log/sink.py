@@ -10,8 +10,7 @@ rows, a frame into a ring of frame rows (gimbal_rt.log.ring), an event into a qu
 rare). Encoding, compression and writing happen in the writer (gimbal_rt.log.writer.serve),
 by default in a separate **process** fed through shared memory. Why a process: a writer thread
 encoding JSON in Python holds the GIL, and a cycle thread waking from its sleep then waits for
-the GIL up to the interpreter's switch interval (5 ms); measured on this machine (1 kHz loop,
-sleep-then-spin wake-up, 20 s per setting, interleaved): see docs/design.md "MCAP log". The
+the GIL up to the interpreter's switch interval (5 ms); the figures: docs/design.md "MCAP log". The
 thread mode (``mode="thread"``) stays for tests and measurements.
 
 A full ring drops the record and counts it (``dropped``; the writer logs a ``log_dropped``

@@ -392,11 +392,11 @@ def _child_main() -> int:
     # Below everything: SCHED_IDLE runs the writer only on CPU time nobody else wants. A nice
     # level is not enough on two cores: a niced writer still takes its share from the service's
     # normal-priority threads, and one of them preempted while it holds the GIL keeps the
-    # real-time cycle thread waiting (measured: lateness p99 9x with a nice-10 writer). With
+    # real-time cycle thread waiting (docs/benchmarks.md "Figures behind the code"). With
     # the cycle's CPU reserved (LogConfig.idle false) the writer cannot run there, the helpers
     # that hold the GIL run SCHED_FIFO, and it stays at normal scheduling: SCHED_IDLE starved
-    # it on the other CPUs when they were busy (the fault campaign's fuzz row: 58,615 of 83,938
-    # rows dropped, counted; none at normal scheduling).
+    # it on the other CPUs when they were busy (rows dropped, counted; none at normal
+    # scheduling).
     stdin = sys.stdin.buffer
     cfg, rows_name, rows_cap, width, frames_name, frames_cap, parent = pickle.load(stdin)
     if cfg.idle:

@@ -309,15 +309,25 @@ def params_to_toml(p: GimbalParams, comment: str = "") -> str:
     return "\n".join(lines)
 
 
+#: The largest TOML file any loader reads (the shipped ones are a few KiB; a gains file with
+#: its verification tables ~20 KiB): a bigger one is refused before it is parsed.
+MAX_TOML_BYTES = 1 << 20
+
+
 def read_toml(path: str | Path, error: type[ValueError]) -> dict[str, Any]:
-    """The parsed TOML document at ``path``; ``error`` (naming the file) if unreadable or bad.
+    """The parsed TOML document at ``path``; ``error`` (naming the file) if unreadable, larger
+    than :data:`MAX_TOML_BYTES` or bad.
 
     Shared by every loader of the project's TOML files (parameters, design specs, gains,
-    scenarios), so they all fail the same clear way.
+    scenarios, the service config), so they all fail the same clear way.
     """
     path = Path(path)
     try:
-        return tomllib.loads(path.read_text())
+        with path.open("rb") as f:
+            raw = f.read(MAX_TOML_BYTES + 1)  # bounded even for a FIFO or /dev/zero
+        if len(raw) > MAX_TOML_BYTES:
+            raise error(f"{path}: larger than {MAX_TOML_BYTES} bytes, not a settings file")
+        return tomllib.loads(raw.decode("utf-8"))
     except OSError as exc:
         raise error(f"{path}: cannot read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:

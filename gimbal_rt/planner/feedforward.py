@@ -11,14 +11,14 @@ passes through zero gets no torque step to chatter on. Must not decide whether i
 no default), and must not allocate on the cycle path:
 :class:`FeedForward` evaluates the model's generated scalar code into a preallocated array.
 
-Why the model torque alone does not remove the lag (measured, Table 4.2 run: RMS pointing error
-8.11 deg without, 8.13 deg with): the I-PD law u = k_q q + k_qd q_dot + k_xi xi (Eq 3.14) feeds
-back the measured state, not the error, so along q = r its P and D terms still ask for
-k_q r + k_qd r_dot, which only the integrator can supply, late. The controller therefore lets
-the reference into its P and D terms whenever it is given this feed-forward
-(gimbal_rt.control.ipd, reference weighting), which makes q = r, xi = 0 an equilibrium of the
-loop: the same run then gives 0.015 deg. That part belongs to the controller, which owns the
-gains and link 2's scheduling; this module only supplies the model torque.
+Why the model torque alone does not remove the lag (on Table 4.2 the pointing error is the
+same with and without it: docs/benchmarks.md "Figures behind the code"): the I-PD law
+u = k_q q + k_qd q_dot + k_xi xi (Eq 3.14) feeds back the measured state, not the error, so
+along q = r its P and D terms still ask for k_q r + k_qd r_dot, which only the integrator can
+supply, late. The controller therefore lets the reference into its P and D terms whenever it
+is given this feed-forward (gimbal_rt.control.ipd, reference weighting), which makes q = r,
+xi = 0 an equilibrium of the loop, and the lag goes. That part belongs to the controller,
+which owns the gains and link 2's scheduling; this module only supplies the model torque.
 """
 
 from __future__ import annotations

@@ -23,8 +23,10 @@ Sections (all optional; the defaults are those of the shipped file):
   this many producer periods, 3),
   ``startup_grace_s`` (s of the first walk to OPERATION ENABLED in which TPDO1 runs are
   tolerated, and after the first hold in which skipped cycles are only counted, 0.5);
-- ``[controller]``: ``mode`` (lpv | lpv-ftc), ``feedforward`` (true), ``gains`` (file: the old
-  name of ``[model] gains``, kept as an alias; both given: refused);
+- ``[controller]``: ``mode`` (lpv | lpv-ftc), ``feedforward`` (true), ``ftc_estimator``
+  (kinematic | rls | pinv: the FTC's fault estimator, default kinematic, the one that holds
+  off the model; rls is the thesis' own, docs/ftc.md), ``gains`` (file: the old name of
+  ``[model] gains``, kept as an alias; both given: refused);
 - ``[model]``: what the controller believes, apart from the gimbal it drives: ``params`` (a
   parameter file, gimbal_rt.model.load_params' format; default the shipped parameters),
   ``gains`` (a gains file computed for that model; default the shipped gains for it). Both
@@ -154,11 +156,17 @@ class HealthSection:
     startup_grace_s: float = 0.5  # TPDO1 runs tolerated during the first walk to enabled
 
 
+#: gimbal_rt.ftc.pipeline.ESTIMATORS, named here so that reading a config does not import the
+#: FTC (scipy); tests/test_service_config.py ties the two.
+FTC_ESTIMATORS = ("kinematic", "rls", "pinv")
+
+
 @dataclass(frozen=True)
 class ControllerSection:
     mode: str = "lpv-ftc"
     feedforward: bool = True
     gains: str | None = None  # None: the shipped gains
+    ftc_estimator: str = "kinematic"  # tells a sensor fault from a model error (docs/ftc.md)
 
 
 @dataclass(frozen=True)
@@ -392,13 +400,13 @@ def config_from_dict(data: Mapping[str, Any], source: str = "config",
         heartbeat_factor=c.num(t, "heartbeat_factor", "health", 3.0, 1.5, 100.0),
         startup_grace_s=c.num(t, "startup_grace_s", "health", hd.startup_grace_s, 0.0, 5.0))
 
-    t = c.table(data, "controller", ("mode", "feedforward", "gains"))
-    gains = c.path(t, "gains", "controller", None)
-    if gains is not None and not Path(gains).is_file():
-        raise c.err("controller.gains", f"{gains}: no such file")
+    t = c.table(data, "controller", ("mode", "feedforward", "gains", "ftc_estimator"))
+    gains = c.path(t, "gains", "controller", None)  # read by load_config, as [model] gains
     controller = ControllerSection(
         mode=c.string(t, "mode", "controller", "lpv-ftc", ("lpv", "lpv-ftc")) or "lpv-ftc",
-        feedforward=c.flag(t, "feedforward", "controller", True), gains=gains)
+        feedforward=c.flag(t, "feedforward", "controller", True), gains=gains,
+        ftc_estimator=c.string(t, "ftc_estimator", "controller", "kinematic",
+                               FTC_ESTIMATORS) or "kinematic")
 
     t = c.table(data, "model", ("params", "gains"))
     mparams = c.path(t, "params", "model", None)
@@ -491,13 +499,17 @@ def load_config(path: str | Path | None) -> ServiceConfig:
     data = read_toml(p, ConfigError)
     cfg = config_from_dict(data, str(path), p.resolve().parent)
     m = data.get("model", {})
-    check_model_files(cfg, "params" in m, "gains" in m)
+    alias = "gains" in data.get("controller", {})  # [controller] gains: [model] gains' old name
+    check_model_files(cfg, "params" in m, "gains" in m or alias,
+                      "controller.gains" if alias else "model.gains")
     return cfg
 
 
-def check_model_files(cfg: ServiceConfig, params: bool = True, gains: bool = True) -> None:
+def check_model_files(cfg: ServiceConfig, params: bool = True, gains: bool = True,
+                      gains_key: str = "model.gains") -> None:
     """Load ``[model] params`` (``params``) and ``[model] gains`` (``gains``, against that
-    model or the shipped one) to refuse a bad file now, as ``FILE: model.KEY: what``."""
+    model or the shipped one) to refuse a bad file now, as ``FILE: model.KEY: what``
+    (``gains_key``: the key the gains file was given under)."""
     from gimbal_rt.model.params import default_params, load_params
 
     m = cfg.model
@@ -513,4 +525,4 @@ def check_model_files(cfg: ServiceConfig, params: bool = True, gains: bool = Tru
         try:
             load_gains(m.gains, model if model is not None else default_params())
         except ValueError as exc:
-            raise ConfigError(f"{cfg.source}: model.gains: {exc}") from None
+            raise ConfigError(f"{cfg.source}: {gains_key}: {exc}") from None

@@ -404,7 +404,7 @@ class Service:
             # Not cycle.status(): its timing snapshot copies the histograms, too much at 50 Hz.
             cause = cycle.cause
             return {"drive_states": list(hardware.drive_states()),
-                    "faults": [cause] if cause is not None else []}
+                    "faults": [cause.text] if cause is not None else []}
 
         def status() -> dict[str, Any]:
             # the log's health beside the cycle's (gimbal_rt.log.sink.McapSink.health)
@@ -417,9 +417,9 @@ class Service:
                      echo=self._echo, echo_line=self._out, goals=goal_wake,
                      watch=watch, on_lost=self._helper_lost)
         # The helper threads' bursts (a goal's events echoed, published, logged) keep out of
-        # the cycle's wake-up (measured: without, a goal every 100 ms moved lateness p99 from
-        # 23-26 to 33-38 us), and run SCHED_FIFO 1 when the cycle runs SCHED_FIFO: not
-        # preempted by ordinary load while they hold the GIL (HelperGate "priority").
+        # the cycle's wake-up (docs/benchmarks.md "Figures behind the code"), and run
+        # SCHED_FIFO 1 when the cycle runs SCHED_FIFO: not preempted by ordinary load while
+        # they hold the GIL (HelperGate "priority").
         gate = HelperGate(clock, lambda: cycle.k,
                           priority=1 if cfg.realtime.priority is not None else None)
         io.gate = gate

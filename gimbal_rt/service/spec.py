@@ -67,7 +67,7 @@ def build_spec(cfg: ServiceConfig, gains: Any, params: GimbalParams) -> CycleSpe
     dt = cfg.fieldbus.period
     ctrl = ControllerConfig(mode=cfg.controller.mode,
                             ipd=IpdConfig(torque_limit=cfg.torque_limit, dt=dt),
-                            ftc=FtcConfig(dt=dt))
+                            ftc=FtcConfig(dt=dt, estimator=cfg.controller.ftc_estimator))
     planner = {"dt": dt, "sample_rate_hz": 1.0 / dt, **cfg.planner_table}
     return CycleSpec(gains=gains, controller=ctrl, mode=cfg.controller.mode,
                      feedforward=cfg.controller.feedforward, planner=planner, q0=None,

@@ -29,6 +29,7 @@ from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from drive_emulator.sensors import GimbalSensors
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
 from gimbal_rt.fieldbus.master import Cia402Master, MasterConfig, MasterError
+from gimbal_rt.hardware import BusReport, Cause
 from gimbal_rt.model import GimbalParams, Plant
 from gimbal_rt.sim.scenario import DT, Scenario
 from protocol.bus import BusConfig, open_bus
@@ -117,7 +118,7 @@ class ModelHardware:
     def enabled(self) -> bool:
         return self._enabled
 
-    def health(self) -> str | None:
+    def health(self) -> Cause | None:
         return None
 
     def quick_stop(self) -> None:
@@ -170,6 +171,24 @@ class ModelHardware:
 
     def close(self) -> None:
         pass
+
+    # The rest of gimbal_rt.hardware.Hardware: nothing between cycles, no bus, no ramps.
+    def idle(self) -> None:
+        pass
+
+    def bus_counts(self) -> dict[str, object] | None:
+        return None
+
+    def bus_report(self) -> list[BusReport]:
+        return []
+
+    @property
+    def enable_error(self) -> str | None:
+        return None
+
+    @property
+    def disabled(self) -> bool:
+        return not self._enabled
 
 
 class EmbeddedHardware(FieldbusHardware):

@@ -22,7 +22,13 @@ settings interleaved and repeated):
    ``SETTLE_S`` of each window left out; and, from the same log's ``/can/frames``, each cycle's
    drives' answer time (SYNC out to the last TPDO1 in), what the drives' stand-in took;
 4. ``gimbal-rt sim SCENARIO --bus external`` in lockstep against ``drive-emulator
-   --scenario SCENARIO``: the summary's real-time factor.
+   --scenario SCENARIO``: the summary's real-time factor;
+5. pointing: the goals of ``pointing`` (tests/bench/pointing.toml) through ``gimbal-rt run``
+   against a ``drive-emulator --scenario`` of it, then through ``sim --bus external`` in
+   lockstep against another; the pointing error of each from its log.
+
+``GIMBAL_BENCH_REGRESSION`` (regression.py) puts a known regression back for the session's
+service runs; a plan's ``parts`` selects which of 1.-5. run (all by default).
 
 Why windows in one run, not runs of their own: runs of their own differed in where their
 deadlines fell against the kernel's tick (gimbal_rt.cycle.phase: quiet runs had 0.1 to
@@ -34,6 +40,7 @@ between the settings is the setting.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -45,6 +52,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import regression
 import zenoh
 from rt import run_cyclictest
 
@@ -58,6 +66,10 @@ GOALS = ({"target": [1.0, 1.0, 0.5], "tilt": 0.1, "arrive": 1.0},
          {"target": [1.0, -0.5, 0.2], "tilt": -0.1, "arrive": 1.0})
 SETTLE_S = 0.5  # s at the start of a window not counted (the last window's backlog drains)
 SETTINGS = ("quiet", "loaded", "flood")
+#: The parts of a session (module docstring, 1.-5.); a plan's ``parts`` may name fewer (a
+#: regression run: only the part whose budget it is meant to fail).
+PARTS = ("main", "windows", "lockstep", "pointing")
+POINTING = "tests/bench/pointing.toml"  # the pointing part's goals (5.), relative to ROOT
 #: The CPUs of the installed service (deploy/gimbal-rt.toml ``realtime.cpu = "last"``): its
 #: cycle alone on the last CPU, everything else on the others. The drives' emulator, the
 #: flooder and this driver (its zenoh client, its readers) stand for other machines: they run
@@ -99,16 +111,21 @@ class Rig:
 
 @contextmanager
 def service_rig(run_dir: Path, tag: str, channel: str, config: Path,
-                emulator_priority: int, ready_s: float = READY_S) -> Iterator[Rig]:
-    """The emulator on udp_multicast ``channel``, then the service with ``config`` once its
-    nodes have booted, ready; whatever happens, everything is stopped at the end."""
-    emu = Proc(_emulator(emulator_priority) + ["-i", "udp_multicast", "-c", channel],
+                emulator_priority: int, ready_s: float = READY_S,
+                emulator_args: tuple[str, ...] = ()) -> Iterator[Rig]:
+    """The emulator on udp_multicast ``channel`` (``emulator_args`` added, e.g. its
+    ``--scenario``), then the service with ``config`` once its nodes have booted, ready
+    (started through regression.py where the benchmark puts a regression back); whatever
+    happens, everything is stopped at the end."""
+    emu = Proc(_emulator(emulator_priority) + ["-i", "udp_multicast", "-c", channel,
+                                               *emulator_args],
                f"{tag}-emulator", run_dir)
     svc: Proc | None = None
     rig: Rig | None = None
     try:
         time.sleep(1.0)  # the emulator's nodes boot before the master looks for them
-        svc = Proc(_all_cpus([str(BIN / "gimbal-rt"), "run", "--config", str(config)]),
+        svc = Proc(_all_cpus([*regression.service_argv(BIN / "gimbal-rt"), "run",
+                              "--config", str(config)]),
                    f"{tag}-service", run_dir)
         svc.wait_ready(ready_s)
         rig = Rig(svc, client())
@@ -130,6 +147,21 @@ def cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / _clk_tck()
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU time (s) of each thread of a process so far, by ``tid name``."""
+    out: dict[str, float] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                text = f.read()
+        except OSError:
+            continue  # the thread ended
+        name = text[text.index("(") + 1:text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        out[f"{tid} {name}"] = (int(fields[11]) + int(fields[12])) / _clk_tck()
+    return out
 
 
 class Proc:
@@ -247,11 +279,16 @@ def service_config(tmp: Path, channel: str, priority: int) -> Path:
     milliseconds, cyclictest's max shows it too). The stops themselves are tested
     in tests/test_cycle.py, tests/test_master_health.py and the fault campaign."""
     path = tmp / "gimbal-rt.toml"
+    realtime = regression.config_lines("realtime")
+    if not any(line.startswith("priority") for line in realtime):
+        realtime.append(f"priority = {priority}")
+    fieldbus = ["sync_watchdog = false", *regression.config_lines("fieldbus")]
     path.write_text(f'id = "{GIMBAL}"\n[bus]\ninterface = "udp_multicast"\n'
                     f'channel = "{channel}"\n[zenoh]\nlisten = ["{ENDPOINT}"]\n'
-                    f'[log]\ndirectory = "{tmp / "log"}"\n[realtime]\npriority = {priority}\n'
-                    'cpu = "last"\n'
-                    '[health]\nmissed_tpdo = 50\noverruns = 0\n[fieldbus]\nsync_watchdog = false\n')
+                    f'[log]\ndirectory = "{tmp / "log"}"\n[realtime]\n'
+                    + "".join(f"{line}\n" for line in realtime) + 'cpu = "last"\n'
+                    '[health]\nmissed_tpdo = 50\noverruns = 0\n[fieldbus]\n'
+                    + "".join(f"{line}\n" for line in fieldbus))
     return path
 
 
@@ -313,15 +350,19 @@ def _service_run(tmp: Path, seconds: float, tag: str, priority: int) -> dict[str
         session, svc = rig.session, rig.svc
         assert session is not None
         load = Load(session)
-        cpu0, t0 = cpu_s(svc.p.pid), time.monotonic()
+        cpu0, t0, thr0 = cpu_s(svc.p.pid), time.monotonic(), thread_cpu_s(svc.p.pid)
         k0 = query_status(session).get("k", 0)
         load.run(seconds)
         status = query_status(session)
-        cpu1, t1 = cpu_s(svc.p.pid), time.monotonic()
+        cpu1, t1, thr1 = cpu_s(svc.p.pid), time.monotonic(), thread_cpu_s(svc.p.pid)
         rc, took = rig.stop()
         cycles = max(1, int(status.get("k", 0)) - int(k0))
+        threads = {name: round((s - thr0.get(name, 0.0)) / cycles * 1e6, 1)
+                   for name, s in thr1.items()}
+        top = dict(sorted(threads.items(), key=lambda kv: -kv[1])[:6])
         return {"tag": tag, "loaded": True, "seconds": t1 - t0, "status": status,
                 "cpu_per_cycle_us": (cpu1 - cpu0) / cycles * 1e6, "cycles_measured": cycles,
+                "thread_cpu_per_cycle_us": top,
                 **load.figures(), "exit_code": rc, "exit_s": took,
                 "service_tail": svc.lines[-3:]}
 
@@ -436,16 +477,16 @@ def transport_floor(cycles: int, priority: int) -> dict[str, Any]:
     return out
 
 
-def lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
+def lockstep(tmp: Path, scenario: str, tag: str = "lockstep",
+             channel: str = "239.74.163.8") -> dict[str, Any]:
     try:
-        return _lockstep(tmp, scenario)
+        return _lockstep(tmp, scenario, tag, channel)
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
-def _lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
-    channel = "239.74.163.8"
-    run_dir = tmp / "lockstep"
+def _lockstep(tmp: Path, scenario: str, tag: str, channel: str) -> dict[str, Any]:
+    run_dir = tmp / tag
     run_dir.mkdir()
     emu = Proc(_all_cpus([str(BIN / "drive-emulator"), "-i", "udp_multicast", "-c", channel,
                           "--scenario", scenario]), "lockstep-emulator", run_dir)
@@ -455,7 +496,8 @@ def _lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
         t0 = time.monotonic()
         r = subprocess.run(_all_cpus([str(BIN / "gimbal-rt"), "sim", scenario, "--bus",
                                       "external", "-i", "udp_multicast", "-c", channel,
-                                      "--summary", str(summary)]),
+                                      "--summary", str(summary),
+                                      "--out", str(run_dir / "sim.mcap")]),
                            cwd=ROOT, capture_output=True, text=True, timeout=600)
         wall = time.monotonic() - t0
         if r.returncode != 0:
@@ -465,24 +507,121 @@ def _lockstep(tmp: Path, scenario: str) -> dict[str, Any]:
         return {"scenario": scenario, "realtime_factor": s.get("realtime_factor"),
                 "cycles": s.get("cycles"), "duration_s": s.get("duration_s"),
                 "pointing_rms_deg": (s.get("pointing_error_deg") or {}).get("rms"),
-                "wall_s_with_startup": wall}
+                "wall_s_with_startup": wall, "log": str(run_dir / "sim.mcap")}
     finally:
         emu.stop()
 
 
+def pointing_rms_deg(logs: list[Path], cycles: int) -> dict[str, Any]:
+    """RMS and max (deg) of the angle between the optical axes of ``q_meas`` and ``q_ref``
+    (tests/helpers/pointing.py: the thesis' kinematics, not gimbal_rt's) over ``cycles``
+    logged cycles from the one before the reference first moves (the goals' receipt: cycle 0
+    of a lockstep run, whenever the goals came in a real-time one); the cycles the log lacks
+    in that span are counted, not filled."""
+    from mcap.reader import make_reader
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from helpers.pointing import angle_deg, optical_axis_world
+
+    rows: dict[int, tuple[list[float], list[float]]] = {}
+    for path in logs:
+        with open(path, "rb") as f:
+            for _s, _c, msg in make_reader(f).iter_messages(topics=["/gimbal/cycle"]):
+                row = json.loads(msg.data)
+                rows[int(row["cycle"])] = (row["q_ref"], row["q_meas"])
+    ks = sorted(rows)
+    start = next((a for a, b in zip(ks, ks[1:], strict=False)
+                  if b == a + 1 and rows[b][0] != rows[a][0]), None)
+    if start is None:
+        raise RuntimeError("pointing: the reference never moved in the log")
+    sq, worst, n = 0.0, 0.0, 0
+    for k in range(start, start + cycles):
+        if k not in rows:
+            continue
+        ref, meas = rows[k]
+        a = angle_deg(optical_axis_world(meas), tuple(optical_axis_world(ref)))
+        sq += a * a
+        worst = max(worst, a)
+        n += 1
+    if n == 0:
+        raise RuntimeError("pointing: no logged cycle after the reference moved")
+    return {"rms_deg": math.sqrt(sq / n), "max_deg": worst, "cycles": n, "first": start,
+            "missing": cycles - n}
+
+
+def pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
+    """The goals of ``scenario`` (tests/bench/pointing.toml) through ``gimbal-rt run`` against
+    a ``drive-emulator --scenario`` of it, sent as one queue the moment the service is ready;
+    then through ``sim --bus external`` in lockstep against another such emulator; the
+    pointing error of both from their logs (:func:`pointing_rms_deg`)."""
+    try:
+        return _pointing(tmp, scenario, priority)
+    except Exception as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
+    import tomllib
+
+    channel = "239.74.163.9"
+    with open(ROOT / scenario, "rb") as f:
+        scen = tomllib.load(f)
+    duration = float(scen["duration"])
+    cycles = round(duration * 1000) - 1  # the lockstep run logs cycles 0 .. duration - 1
+    run_dir = tmp / "pointing"
+    run_dir.mkdir()
+    config = service_config(run_dir, channel, priority)
+    with service_rig(run_dir, "pointing", channel, config, priority - 1,
+                     emulator_args=("--scenario", str(ROOT / scenario))) as rig:
+        session = rig.session
+        assert session is not None
+        load = Load(session)  # its events subscriber counts the goals accepted
+        sub = session.declare_subscriber(f"gimbal/{GIMBAL}/events", load._event)
+        for g in scen["goal"]:
+            session.put(f"gimbal/{GIMBAL}/goal", json.dumps(
+                {"target": g["target"], "tilt": g.get("tilt", 0.0), "arrive": g["arrive"],
+                 "queue": bool(g.get("queue", False))}))
+            load.sent += 1
+        time.sleep(duration + 1.0)
+        status = query_status(session)
+        sub.undeclare()
+        rig.stop()
+    rt = pointing_rms_deg(sorted((run_dir / "log").glob("*.mcap")), cycles)
+    ls = lockstep(tmp, scenario, "pointing-lockstep", "239.74.163.10")
+    if "error" in ls:
+        return {"error": f"lockstep: {ls['error']}", "realtime": rt}
+    lk = pointing_rms_deg([Path(ls["log"])], cycles)
+    t = status.get("timing", {})
+    return {"scenario": scenario, "realtime": rt, "lockstep": lk,
+            "goals_sent": load.sent, "goals_accepted": load.figures()["goals_accepted"],
+            "sim_summary_rms_deg": ls.get("pointing_rms_deg"), "state": status.get("state"),
+            "faults": status.get("faults"),
+            "timing": {k: t.get(k) for k in ("cycles", "misses", "overruns", "stalls",
+                                             "lateness_p99_us")},
+            "missed_tpdo": status.get("missed_tpdo", t.get("missed_tpdo"))}
+
+
 def main(plan: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"plan": plan, "cpus": {"cycle": CYCLE_CPU,
-                                                  "others": sorted(OTHER_CPUS)}}
+                                                  "others": sorted(OTHER_CPUS)},
+                           "regression": regression.active()}
+    parts = set(plan.get("parts") or PARTS)
     os.sched_setaffinity(0, OTHER_CPUS)  # before any thread of this process (CPUS above)
     with tempfile.TemporaryDirectory(prefix="gimbal-bench-") as d:
         tmp = Path(d)
-        out["cyclictest"] = run_cyclictest(int(plan["main_s"] * 1000), plan["priority"],
-                                           cpu=CYCLE_CPU).as_dict()
-        out["transport"] = transport_floor(int(plan["main_s"] * 1000), int(plan["priority"]))
         prio = int(plan["priority"])
-        out["main"] = service_run(tmp, plan["main_s"], "main", prio)
-        out["windows"] = windows_run(tmp, int(plan["rounds"]), float(plan["window_s"]), prio)
-        out["lockstep"] = lockstep(tmp, plan["scenario"])
+        if "main" in parts:
+            out["cyclictest"] = run_cyclictest(int(plan["main_s"] * 1000), prio,
+                                               cpu=CYCLE_CPU).as_dict()
+            out["transport"] = transport_floor(int(plan["main_s"] * 1000), prio)
+            out["main"] = service_run(tmp, plan["main_s"], "main", prio)
+        if "windows" in parts:
+            out["windows"] = windows_run(tmp, int(plan["rounds"]), float(plan["window_s"]),
+                                         prio)
+        if "lockstep" in parts:
+            out["lockstep"] = lockstep(tmp, plan["scenario"])
+        if "pointing" in parts:
+            out["pointing"] = pointing(tmp, plan.get("pointing", POINTING), prio)
     return out
 
 

@@ -1,10 +1,11 @@
 """Benchmark: the FTC on the plant family (issue 21), busless and lockstep, Table 4.2 path.
 
 Plants: tests/bench/robust.py's set (the nominal model, ``GIMBAL_FTC_BENCH_N`` seeded family
-members, default 50, and the four corners). Per plant four runs, all with the default
+members, default 50, and the four corners). Per plant six runs, all with the default
 controller of scenarios/table-4-2.toml: healthy sensors without FTC (``table-4-2``) and with it
 (``table-4-2-ftc``), the Tables 5.2-5.5 faults without FTC (``table-4-2-faults-noftc``) and
-with it (``table-4-2-faults-ftc``). Prints median / p95 / max
+with it (``table-4-2-faults-ftc``), and both again with ``ftc.estimator = "kinematic"``
+(``table-4-2-kinematic-ftc``, ``table-4-2-faults-kinematic-ftc``). Prints median / p95 / max
 of each column and of the ratios.
 
 "Declared": an estimator episode opened (``FaultRls.episodes``, the FTC's own "a residual says
@@ -13,12 +14,15 @@ this sensor changed", which is what lets an estimate move) or any estimate off (
 Asserted on every plant: with healthy sensors nothing is declared and FTC <= 1.3 x no FTC;
 with the faults, FTC <= no FTC (the run-away guard, FtcConfig.guard: an axis whose observer
 carried more model error than the guard while healthy falls back to its raw sensors).
-NOT asserted (the scheme does not meet them off the model, docs/ftc.md "Plants that are not
-the model"): with the faults, FTC <= 2 x the fault-free run and no FTC >= 5 x FTC; they are
-printed, with how many plants meet them, and the plants whose axes fell back.
+With the kinematic estimator: with the faults, pointing RMS <= ``KINEMATIC_FAULTS_RMS`` and
+no FTC >= ``KINEMATIC_NOFTC_RATIO`` x FTC on every plant; with healthy sensors nothing declared
+and the no-FTC run to the bit. NOT asserted: FTC <= 2 x the fault-free run (fault-free is
+~0.001 deg with these gains: unreachable, docs/ftc.md), and for the thesis' estimator off the
+model no FTC >= 5 x FTC; they are printed, with how many plants meet them, and the plants whose
+axes fell back.
 
-Cost: four 50 s runs per plant; 5 plants took 7.5 min on the shared 2-CPU VM, so the default 55
-take over an hour (``GIMBAL_FTC_BENCH_N=0``: the nominal model and the corners only).
+Cost: six 50 s runs per plant: the default 55 plants take well over an hour on the shared
+2-CPU VM (``GIMBAL_FTC_BENCH_N=0``: the nominal model and the corners only).
 """
 
 from __future__ import annotations
@@ -35,7 +39,13 @@ from gimbal_rt.sim.runner import SimRunner
 from gimbal_rt.sim.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
-RUNS = ("table-4-2", "table-4-2-ftc", "table-4-2-faults-noftc", "table-4-2-faults-ftc")
+RUNS = ("table-4-2", "table-4-2-ftc", "table-4-2-faults-noftc", "table-4-2-faults-ftc",
+        "table-4-2-kinematic-ftc", "table-4-2-faults-kinematic-ftc")
+# With the faults, ftc.estimator = "kinematic" (docs/ftc.md): pointing RMS on every plant
+# (deg; the target of docs/ftc.md, 1.3x the largest measured on the nominal model and the four
+# corners, 0.078) and its ratio to no FTC (measured >= 220 there).
+KINEMATIC_FAULTS_RMS = 0.1
+KINEMATIC_NOFTC_RATIO = 5.0
 
 
 def _scenario(run: str, plant: Plant) -> Scenario:
@@ -47,7 +57,11 @@ def _scenario(run: str, plant: Plant) -> Scenario:
         faults = load_scenario(ROOT / "scenarios" / "table-4-2-faults-ftc.toml").faults
         sc = replace(sc, faults=faults)
     if run.endswith("-ftc"):
-        sc = replace(sc, mode="lpv-ftc", controller=replace(sc.controller, mode="lpv-ftc"))
+        ftc = sc.controller.ftc
+        if "kinematic" in run:
+            ftc = replace(ftc, estimator="kinematic")
+        sc = replace(sc, mode="lpv-ftc", controller=replace(sc.controller, mode="lpv-ftc",
+                                                            ftc=ftc))
     return sc
 
 
@@ -62,7 +76,7 @@ def _one(args: tuple[Plant, str]) -> tuple[str, str, float, int, float]:
     if ftc is None:
         return plant.name, run, rms, 0, 0.0
     ep = sum(a.est_q.episodes + a.est_qd.episodes for a in ftc.axes)
-    if "faults" in run:
+    if "faults" in run and "kinematic" not in run:
         ep = ftc.fallbacks  # with the faults: how many axes fell back to their raw sensors
     dev = max(max(abs(a.gamma_q - 1.0), abs(a.offset_q), abs(a.gamma_qd - 1.0),
                   abs(a.offset_qd)) for a in ftc.axes)
@@ -107,3 +121,13 @@ def test_ftc_on_the_plant_family() -> None:
         _, ep, dev = res[(p, "table-4-2-ftc")]
         assert ep == 0 and dev == 0.0, (p, ep, dev)
         assert hr <= 1.3, (p, hr)
+    kin = col["table-4-2-faults-kinematic-ftc"]
+    kin_ratio = [res[(p, "table-4-2-faults-noftc")][0] / k for p, k in zip(names, kin, strict=True)]
+    print(_stats("faults no FTC / kinematic", kin_ratio))
+    for p, rms, ratio in zip(names, kin, kin_ratio, strict=True):
+        assert rms <= KINEMATIC_FAULTS_RMS, (p, rms)
+        assert ratio >= KINEMATIC_NOFTC_RATIO, (p, ratio)
+        # healthy sensors: nothing declared, the raw sensors exactly (the no-FTC run)
+        rms_h, ep, dev = res[(p, "table-4-2-kinematic-ftc")]
+        assert ep == 0 and dev == 0.0, (p, ep, dev)
+        assert rms_h == res[(p, "table-4-2")][0], (p, rms_h)

@@ -28,6 +28,7 @@ def test_bench_realtime_clock_vs_cyclictest() -> None:
     out = json.loads(r.stdout)
     assert not out["warnings"], out["warnings"]  # root: FIFO and mlockall must be had
     loop = latency_from_bins("clock probe", out["bins"], out["max_us"], out["overflow"])
-    print(f"\n{ref.line()}\n{loop.line()}")
+    print(f"\n{ref.line()}\n{loop.line()}  CPU {out['cpu_per_cycle_us']:.0f} us/cycle "
+          f"(spin {out['spin_us']:.0f} us)")
     check("realtime_clock_lateness_vs_cyclictest", "p99", loop.p99_us, 1.5 * ref.p99_us,
           note=f"1.5 x cyclictest p99 {ref.p99_us:.0f} us")

@@ -2,10 +2,12 @@
 frames, python-can only (no project code), at the service's priority and period.
 
 Run as ``python udp_floor.py CYCLES PRIORITY CHANNEL [CPU]`` inside the benchmark's private
-network namespace (rt.in_netns); prints one JSON object: round-trip figures (us) and how many round
-trips took longer than the half period the service's cycle gives its TPDO1s (``tpdo_timeout``),
-beyond which a cycle can overrun whatever the code does. Both processes run SCHED_FIFO (the
-answerer one below) and hold the PM QoS CPU latency at 0 as cyclictest and the service do.
+network namespace (rt.in_netns); prints one JSON object: round-trip figures (us), the pinger's
+process CPU per cycle (os.times: what python-can's send and receive cost, beside the service's)
+and how many round trips took longer than the half period the service's cycle gives its TPDO1s
+(``tpdo_timeout``), beyond which a cycle can overrun whatever the code does. Both processes run
+SCHED_FIFO (the answerer one below) and hold the PM QoS CPU latency at 0 as cyclictest and the
+service do.
 Owns nothing else; used by rt_service.py beside cyclictest.
 """
 
@@ -58,6 +60,7 @@ def ping(channel: str, priority: int, cycles: int, period_s: float = 1e-3) -> di
     try:
         time.sleep(0.5)  # the answerer joins the group
         t_next = time.monotonic_ns()
+        cpu0 = os.times()
         for _ in range(cycles):
             t_next += round(period_s * 1e9)
             while bus.recv(0.0) is not None:  # echoes and late answers of the last ping
@@ -78,13 +81,15 @@ def ping(channel: str, priority: int, cycles: int, period_s: float = 1e-3) -> di
                 time.sleep(left)
             else:
                 t_next = time.monotonic_ns()  # late: skip, as cyclictest does
+        cpu1 = os.times()
     finally:
         bus.shutdown()
+    cpu_s = (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
     rtt.sort()
     n = len(rtt)
     return {"cycles": n, "p50_us": rtt[n // 2], "p99_us": rtt[min(n - 1, int(n * 0.99))],
             "max_us": rtt[-1], "slow": sum(1 for x in rtt if x > SLOW_US), "lost": lost,
-            "slow_us": SLOW_US}
+            "slow_us": SLOW_US, "cpu_per_cycle_us": cpu_s / max(1, cycles) * 1e6}
 
 
 def main(cycles: int, priority: int, channel: str, cpu: int | None = None
