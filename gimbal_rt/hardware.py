@@ -47,7 +47,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["BusReport", "Cause", "CauseKind", "Hardware"]
+__all__ = ["BusReport", "Cause", "CauseKind", "Hardware", "NoBus"]
 
 #: (what, node, count since the last report, total): one kind of frame that cannot be the
 #: drives' (gimbal_rt.fieldbus), as ``Hardware.bus_report`` lists them.
@@ -175,3 +175,17 @@ class Hardware(Protocol):
 
     def write_positions(self, q_ref: Sequence[float] | NDArray[np.float64]) -> None:
         """Position targets (rad, CSP) acting from the next SYNC on (``position_mode`` only)."""
+
+
+class NoBus:
+    """The Hardware members of a hardware without a bus (the model, a replayed log): nothing
+    to book between cycles, no bus counters, nothing to report."""
+
+    def idle(self) -> None:
+        pass
+
+    def bus_counts(self) -> dict[str, object] | None:
+        return None
+
+    def bus_report(self) -> list[BusReport]:
+        return []

@@ -25,6 +25,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from gimbal_rt.cliutil import add_bus_options
+
 __all__ = ["register", "run", "MAX_LOG_BYTES", "MAX_LOG_CYCLES"]
 
 #: The largest log ``--from`` reads (bytes), and the most cycles it fits (20 min at 1 kHz).
@@ -52,13 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", metavar="FILE",
                    help="scenario file giving the simulated drives' start state, sensors, "
                         "seed and [plant] (only those are used)")
-    p.add_argument("--bus", choices=("embedded", "none", "external"), default="embedded",
-                   help="embedded (default): the emulated drives behind the master on a "
-                        "virtual bus; none: the busless model; external: the drives already "
-                        "on the bus -i/-c (a drive-emulator process or real drives)")
-    p.add_argument("-i", "--interface", help="python-can interface of --bus external")
-    p.add_argument("-c", "--channel", help="python-can channel of --bus external")
-    p.add_argument("-b", "--bitrate", type=int, help="bit rate of --bus external")
+    add_bus_options(p)
     p.add_argument("--report", metavar="DIR",
                    help="also write DIR/index.html: measured against predicted torque, the "
                         "friction curves, the frequency responses (H1, coherence) per axis")

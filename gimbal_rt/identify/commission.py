@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from gimbal_rt.cliutil import add_bus_options
+
 __all__ = ["register", "run", "Verification", "verify_scenario", "encoder_pointing",
            "VERIFY_DURATION", "VERIFY_TARGET", "DEFAULT_SPEC", "FALLBACK_SPEC"]
 
@@ -71,13 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", metavar="FILE",
                    help="parameter file of the simulated gimbal (default: the shipped one; "
                         "not with --bus external)")
-    p.add_argument("--bus", choices=("embedded", "none", "external"), default="embedded",
-                   help="embedded (default): the emulated drives behind the master on a "
-                        "virtual bus; none: the busless model; external: the drives already "
-                        "on the bus -i/-c")
-    p.add_argument("-i", "--interface", help="python-can interface of --bus external")
-    p.add_argument("-c", "--channel", help="python-can channel of --bus external")
-    p.add_argument("-b", "--bitrate", type=int, help="bit rate of --bus external")
+    add_bus_options(p)
     p.add_argument("--log", metavar="FILE.mcap",
                    help="log every cycle of the identification to this MCAP file")
     p.add_argument("--duration", type=float, default=120.0,

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gimbal_rt.hardware import BusReport, Cause, CauseKind
+from gimbal_rt.hardware import Cause, CauseKind, NoBus
 from gimbal_rt.log import channels as ch
 from gimbal_rt.log.reader import LogData, LogError, read_log
 
@@ -113,7 +113,7 @@ def gains_from_text(text: str, params: Any, source: str) -> Any:
             raise LogError(f"{source}: {str(exc).replace(str(p), 'gains')}") from None
 
 
-class ReplayHardware:
+class ReplayHardware(NoBus):
     """The logged inputs of ``log`` as hardware (see the module docstring)."""
 
     def __init__(self, log: LogData, position_mode: bool = False) -> None:
@@ -238,15 +238,6 @@ class ReplayHardware:
     qd_clean: list[float] | None = None
     enable_error: str | None = None
     disabled = True  # the logged state changes say when the drives were down
-
-    def idle(self) -> None:
-        pass
-
-    def bus_counts(self) -> dict[str, object] | None:
-        return None
-
-    def bus_report(self) -> list[BusReport]:
-        return []
 
 
 def _logged_requests(log: LogData) -> list[Any]:

@@ -22,6 +22,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from gimbal_rt.cliutil import add_bus_options
+
 if TYPE_CHECKING:
     from gimbal_rt.model import GimbalParams
     from gimbal_rt.sim.scenario import Scenario
@@ -36,13 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run SCENARIO.toml in lockstep (as fast as the CPU allows) and print the "
                     "summary. --bus none closes the loop on the model directly.")
     p.add_argument("scenario", help="scenario file (TOML, see docs/design.md)")
-    p.add_argument("--bus", choices=("none", "embedded", "external"), default="embedded",
-                   help="none: no fieldbus; embedded (default): drives in-process on a "
-                        "python-can virtual bus; external: the drives already on the bus -i/-c "
-                        "(a drive-emulator process or real drives)")
-    p.add_argument("-i", "--interface", help="python-can interface (drives on a real bus)")
-    p.add_argument("-c", "--channel", help="python-can channel")
-    p.add_argument("-b", "--bitrate", type=int, help="bit rate")
+    add_bus_options(p)
     p.add_argument("--out", help="also write every cycle of the run as MCAP to this file "
                                  "(gimbal-rt replay / report read it), on every --bus")
     p.add_argument("--summary", help="also write the summary as JSON to this file")

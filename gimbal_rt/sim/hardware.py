@@ -29,7 +29,7 @@ from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from drive_emulator.sensors import GimbalSensors
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
 from gimbal_rt.fieldbus.master import Cia402Master, MasterConfig, MasterError
-from gimbal_rt.hardware import BusReport, Cause
+from gimbal_rt.hardware import Cause, NoBus
 from gimbal_rt.model import GimbalParams, Plant
 from gimbal_rt.sim.scenario import DT, Scenario
 from protocol.bus import BusConfig, open_bus
@@ -82,7 +82,7 @@ class _Cascades:
             ax.reset()
 
 
-class ModelHardware:
+class ModelHardware(NoBus):
     """Plant + sensors with the fieldbus' one-cycle torque delay, and no bus.
 
     The health part of :class:`gimbal_rt.hardware.Hardware` is trivial: always healthy, every
@@ -172,16 +172,7 @@ class ModelHardware:
     def close(self) -> None:
         pass
 
-    # The rest of gimbal_rt.hardware.Hardware: nothing between cycles, no bus, no ramps.
-    def idle(self) -> None:
-        pass
-
-    def bus_counts(self) -> dict[str, object] | None:
-        return None
-
-    def bus_report(self) -> list[BusReport]:
-        return []
-
+    # The rest of gimbal_rt.hardware.Hardware (idle, bus counts: NoBus's): no ramps.
     @property
     def enable_error(self) -> str | None:
         return None
