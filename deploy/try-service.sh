@@ -1,28 +1,29 @@
 #!/bin/sh
 # Tries the service on this machine, no CAN hardware, no root: in one private network
 # namespace (unshare -rn: its own loopback, nothing reaches the host's network) it starts
-# the emulated drives (drive-emulator on udp_multicast), `gimbal-rt run` with the shipped
-# configuration (deploy/gimbal-rt.toml; the bus switched to udp_multicast, the log in
-# --log-dir), waits for its `ready` line, then runs an interactive shell there (or COMMAND),
-# with .venv/bin on the PATH: `gimbal-rt status`, `gimbal-rt goal 1 1 0.5`, ... work as is.
+# the emulated drives (drive-emulator on udp_multicast), `gimbal-rt run` with
+# deploy/try-service.toml (the built-in defaults, the health limits at this rig's floor: see
+# that file; the log in --log-dir), waits for its `ready` line, then runs an interactive
+# shell there (or COMMAND), with .venv/bin on the PATH: `gimbal-rt status`, `gimbal-rt goal
+# 1 1 0.5`, ... work as is.
 # It prints the namespace's PID: from any other shell, `nsenter -t PID -U -n
 # --preserve-credentials` joins it. On exit (the shell or COMMAND ends, Ctrl-C, SIGTERM) the
 # service is stopped with SIGTERM (its controlled stop), then the emulator; the namespace
 # goes with them. Exit status: COMMAND's (2: bad usage or the service did not come up).
 #
 # usage: deploy/try-service.sh [--config FILE] [--log-dir DIR] [--timeout S] [-- COMMAND...]
-#   --config FILE  service configuration (default deploy/gimbal-rt.toml)
+#   --config FILE  service configuration (default deploy/try-service.toml)
 #   --log-dir DIR  MCAP logs and the processes' output (default ./gimbal-rt-log)
 #   --timeout S    s to wait for the emulator and for the service's ready line (default 120)
 set -eu
 
 HERE=$(cd "$(dirname "$0")" && pwd)
 ROOT=$(dirname "$HERE")
-CONFIG=$HERE/gimbal-rt.toml
+CONFIG=$HERE/try-service.toml
 LOGDIR=./gimbal-rt-log
 TIMEOUT=120
 
-usage() { sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; }
 fail() { echo "try-service.sh: $*" >&2; exit 2; }
 
 while [ $# -gt 0 ]; do

@@ -1,6 +1,7 @@
 """Defaults that run: the shipped configuration (deploy/gimbal-rt.toml) as the product ships
-it. ``deploy/try-service.sh`` (the emulated drives, the service with the shipped file and a
-command, in one private network namespace, ``unshare -rn``) answers ``status`` and cleans up;
+it. ``deploy/try-service.sh`` (the emulated drives, the service with deploy/try-service.toml
+and a command, in one private network namespace, ``unshare -rn``) holds without a fault,
+answers ``status`` and cleans up;
 its bad usage is one line and exit 2; the shipped SYNC watchdog reaches the drives' 0x2031;
 ``run --log-dir`` overrides the config's folder and is refused cleanly when bad.
 
@@ -44,7 +45,8 @@ def test_try_service_runs_a_command_in_its_namespace(tmp_path: Path) -> None:
     assert m is not None, why
     status = json.loads(r.stdout[r.stdout.index("\n{") + 1:])
     assert status["ok"] is True and status["gimbal"] == "g1", why
-    assert status["state"] in ("holding", "moving", "quick-stopped", "fault"), why
+    # what a user trying the README gets: the gimbal up and holding, no stop
+    assert status["state"] in ("holding", "moving") and status["faults"] == [], why
     out = (logs / "try-service.out").read_text()
     assert "stopping (SIGTERM)" in out, out[-3000:]  # cleaned up by the script's exit
     assert list(logs.glob("gimbal-g1-*.mcap")), out[-3000:]
@@ -98,3 +100,18 @@ def test_try_service_refuses_bad_usage(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert r.returncode == 2 and r.stdout == "", r
     assert r.stderr == "try-service.sh: unknown argument '--bogus' (see --help)\n", r.stderr
+
+
+def test_the_try_config_differs_from_the_built_in_defaults_only_in_the_rigs_limits() -> None:
+    """deploy/try-service.toml is the built-in defaults but the bus and the limits its header
+    explains (a try on the emulator is the product, not another configuration of it)."""
+    from dataclasses import replace
+
+    from gimbal_rt.service.config import load_config
+
+    tried, built_in = load_config(ROOT / "deploy" / "try-service.toml"), load_config(None)
+    assert tried.health.missed_tpdo == 80 and tried.health.overruns is None
+    assert not tried.fieldbus.sync_watchdog and tried.bus.interface == "udp_multicast"
+    same = replace(tried, source=built_in.source, bus=built_in.bus, health=built_in.health,
+                   fieldbus=built_in.fieldbus)
+    assert same == built_in
