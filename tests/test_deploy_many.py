@@ -15,7 +15,10 @@ test checks what it saw:
 
 The router here runs without the shipped authentication and access control: the command line
 clients have no way to give credentials (see the report of issue 12). The relaxations of a
-loaded VM without SCHED_FIFO are those of tests/test_service_e2e.py.
+loaded VM without SCHED_FIFO are those of tests/test_service_e2e.py, the TPDO1 limit raised to
+the config's largest (1 s): four Python processes on udp_multicast (two services, two emulated
+drives) share this VM's two CPUs, and an emulator starved for 200 ms once quick-stopped g2
+mid-goal in CI; what this file tests is the routing, not the health limits.
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ def driver(out: Path) -> None:
                 [log]
                 enabled = false
                 [health]
-                missed_tpdo = 200
+                missed_tpdo = 1000  # the most the config takes: routing is tested, not health
                 overruns = 0
                 [fieldbus]
                 sync_watchdog = false
