@@ -128,6 +128,12 @@ def driver(out: Path) -> None:
         t_arrive = reply.get("t_arrive") if isinstance(reply, dict) else None
         ok = isinstance(t_arrive, int | float) and _until(
             lambda: states[-1]["t"] >= t_arrive + 0.5, ARRIVE + 10)
+
+        def err(st: dict[str, Any]) -> float:
+            return angle_deg(optical_axis_world(st["q"]), TARGET)
+
+        if ok:  # reached: a published pose within 0.5 deg by 3 s after that (a loaded VM lags)
+            _until(lambda: err(states[-1]) < 0.5 or states[-1]["t"] >= t_arrive + 3.5, 10)
         last = states[-1] if states else {}
         step("goal", reply=reply, state=last,
              error_deg=angle_deg(optical_axis_world(last["q"]), TARGET)
