@@ -81,7 +81,17 @@ def _affinity(pid: int) -> dict[str, Any]:
         kids[Path(f"/proc/{c}/cmdline").read_text().replace("\0", " ")[-40:]] = {
             "cpus": _cpus(st.split("Cpus_allowed_list:\t", 1)[1].splitlines()[0]),
             "policy": policy}  # proc(5) stat field 41: 0 SCHED_OTHER, 5 SCHED_IDLE
-    return {"threads": threads, "children": kids}
+    return {"threads": threads, "children": kids, "packages": _mapped_packages(pid)}
+
+
+def _mapped_packages(pid: int) -> list[str]:
+    """The site-packages distributions whose files ``pid`` maps (/proc/PID/maps)."""
+    names = set()
+    for line in Path(f"/proc/{pid}/maps").read_text().splitlines():
+        _, sep, rest = line.partition("site-packages/")
+        if sep:
+            names.add(rest.split("/", 1)[0])
+    return sorted(names)
 
 
 def driver(out: Path) -> None:
@@ -221,6 +231,10 @@ def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
     # every other thread and the log writer off it (one CPU: nothing moves, all share it)
     allowed = sorted(os.sched_getaffinity(0))
     last, threads = allowed[-1], res["affinity"]["threads"]
+    # what it loaded: numpy's compiled libraries, never scipy's (docs/benchmarks.md "Soak":
+    # under mlockall what an import touches stays resident)
+    pkgs = res["affinity"]["packages"]
+    assert "numpy" in pkgs and not any(p.startswith("scipy") for p in pkgs), why
     if len(allowed) > 1:
         assert [c for _n, c in threads].count([last]) == 1, why
         assert all(last not in c for _n, c in threads if c != [last]), why

@@ -111,11 +111,22 @@ def _to_toml(data: dict) -> str:
     (lambda d: d.pop("control_model"), "control_model: missing"),
     # Same parameters, but the control model's code now computes other numbers: refused too.
     (lambda d: d["control_model"].__setitem__("b2", 50.0), "control_model.b2 = 50.0"),
+    (lambda d: d["control_model"].__setitem__("theta1_min", d["control_model"]["theta1_min"]
+                                              * (1 + 1e-6)), "control_model.theta1_min"),
 ])
 def test_malformed_file_names_the_key(tmp_path: Path, edit: object, key: str) -> None:
     path = _write_modified(tmp_path, edit)
     with pytest.raises(GainsError, match=key.replace(".", r"\.")):
         load_gains(path, default_params())
+
+
+def test_model_numbers_within_the_search_precision_load(tmp_path: Path) -> None:
+    # the bounds' local search stops within ~1e-9 (relative) of its optimum: such a difference
+    # is not a changed model
+    want = tomllib.loads(SHIPPED.read_text())["control_model"]["theta1_min"] * (1 + 1e-8)
+    g = load_gains(_write_modified(tmp_path, lambda d: d["control_model"].__setitem__(
+        "theta1_min", want)), default_params())
+    assert dict(g.model)["theta1_min"] == pytest.approx(want, rel=1e-15)
 
 
 def test_unreadable_or_invalid_toml(tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ What each mechanism of a RealtimeClock buys:
 - affinity to ``cpu``: the cycle on the CPU kept for it (gimbal_rt.cycle.cpu);
 - mlockall, on fault (``MCL_ONFAULT``): a page the cycle has touched once (its first
   cycles) is never paged out, so it never faults again (a path first taken later faults
-  once), and the pages the process never touches (most of numpy's and scipy's libraries)
+  once), and the pages the process never touches (most of numpy's libraries)
   are not read in and locked;
 - the PM QoS CPU wake-up latency held at ``cpu_dma_latency_us`` (``/dev/cpu_dma_latency``, 0 in
   the service, as cyclictest holds it while it measures): a CPU left to enter an idle state is
@@ -276,7 +276,7 @@ class RealtimeClock:
             if libc is None or not hasattr(libc, "mlockall"):
                 self.missing.append("mlockall (no libc)")
             # MCL_ONFAULT (Linux >= 4.4): pages lock once touched; without it every mapped page
-            # of numpy's and scipy's libraries is read in and locked, most never used.
+            # of numpy's libraries is read in and locked, most never used.
             elif (libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0
                   and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0):
                 err = ctypes.get_errno()

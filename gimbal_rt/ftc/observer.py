@@ -6,9 +6,9 @@ gimbal_rt.synthesis.gains; ``a_g`` is link 2's gravity acceleration, a known inp
 the observer's position input) for C = I (position path) and C = [1 0] (velocity path).
 Must not estimate faults or compute control.
 
-Discretisation (computed once, at construction, with scipy.linalg.expm): the observer is an LTI
-system ``xhat_dot = F xhat + B u + G w`` with F = A + L C and exogenous inputs u (torque) and
-w = (a_g, y). Over one cycle [t_{k-1}, t_k]:
+Discretisation (computed once, at construction, with model.linalg.expm: the service loads no
+scipy): the observer is an LTI system ``xhat_dot = F xhat + B u + G w`` with F = A + L C and
+exogenous inputs u (torque) and w = (a_g, y). Over one cycle [t_{k-1}, t_k]:
 - u is held (zero-order hold): the drive applies one target torque from SYNC to SYNC, so ZOH is
   exact for it;
 - w is linear between its samples at t_{k-1} and t_k (first-order hold, triangle hold): the
@@ -25,10 +25,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-import scipy.linalg
-import scipy.signal
 from numpy.typing import NDArray
 
+from gimbal_rt.model.linalg import expm, observer_gain
 from gimbal_rt.synthesis.gains import ObserverLink
 
 __all__ = ["discretize_observer", "FullObserver", "PositionObserver", "DisturbanceObserver",
@@ -54,7 +53,7 @@ def discretize_observer(f: FloatArray, b: FloatArray, g: FloatArray, dt: float) 
     big[:n, n:n + 1] = b
     big[:n, n + 1:n + 1 + m] = g
     big[n + 1:n + 1 + m, n + 1 + m:] = np.eye(m)
-    e = scipy.linalg.expm(big * dt)
+    e = expm(big * dt)
     phi = e[:n, :n]
     gam_u = e[:n, n]
     gw0 = e[:n, n + 1:n + 1 + m]  # acts on w_{k-1}
@@ -224,11 +223,11 @@ class DisturbanceObserver:
         b3 = np.array([0.0, b, 0.0])
         e_g = np.array([[0.0], [1.0 if link.gravity_input else 0.0], [0.0]])
         c = np.array([[1.0, 0.0, 0.0]])
-        placed = scipy.signal.place_poles(a3.T, c.T, [-abs(p) for p in poles])
-        self._t = _disturbance_rows(a3, b3, e_g, np.asarray(placed.gain_matrix).reshape(3), dt)
+        gain = observer_gain(a3, c, [-abs(p) for p in poles])
+        self._t = _disturbance_rows(a3, b3, e_g, gain, dt)
         self._h = _disturbance_rows(a3, b3, e_g, -np.array([l_hold[0], l_hold[1], 0.0]), dt)
         self._m = _disturbance_rows(a3, b3, e_g, np.zeros(3), dt)
-        self.track_poles = np.linalg.eigvals(a3 - np.asarray(placed.gain_matrix).reshape(3, 1) @ c)
+        self.track_poles = np.linalg.eigvals(a3 - gain.reshape(3, 1) @ c)
         self.gravity_input = bool(link.gravity_input)
         self.tracking = True
         self.q = self.v = self.tau = 0.0

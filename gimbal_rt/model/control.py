@@ -11,7 +11,7 @@ How the bounds are found (a search that can be trusted, not a local optimiser's 
   are at the box's vertices: max = const + 2 pi sum_k |c_iik(q)|. What remains is a smooth
   periodic function of (q2, q3) (B does not depend on q1: joint 1 turns about gravity). It is
   maximised on a dense periodic grid and the best grid points are polished by a bounded local
-  optimiser; the grid spacing bounds what can be missed.
+  search (model.linalg.maximise_box); the grid spacing bounds what can be missed.
 - theta_2 is a function of q2 alone for this gimbal (link 3's centre of mass lies on its axis;
   checked at construction): a dense 1-D grid on each side of the partition plus polishing.
 - The means of Eq 3.4 are integrals of smooth periodic functions over the torus, for which the
@@ -32,10 +32,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import minimize
 
 from gimbal_rt.model import _generated as gen
 from gimbal_rt.model.dynamics import coefficients
+from gimbal_rt.model.linalg import maximise_box
 from gimbal_rt.model.params import GimbalParams, default_params
 
 __all__ = ["ControlModel", "control_model", "theta1", "theta2_raw", "theta3", "decoupled_dynamics",
@@ -152,10 +152,10 @@ def _grid_extreme(fun: object, lo: list[float], hi: list[float], n: int, sign: f
     pts = np.stack([m.ravel() for m in mesh], axis=1)
     vals = np.array([sign * f(p) for p in pts])  # type: ignore[operator]
     best = float(vals.max())
+    spacing = max((b - a) / (n - 1) for a, b in zip(lo, hi, strict=True))
     for idx in np.argsort(vals)[-5:]:
-        res = minimize(lambda x: -sign * f(x), pts[idx], method="L-BFGS-B",  # type: ignore[operator]
-                       bounds=list(zip(lo, hi, strict=True)))
-        best = max(best, float(-res.fun))
+        _, val = maximise_box(lambda x: sign * f(x), pts[idx], lo, hi, spacing)  # type: ignore[operator]
+        best = max(best, val)
     return sign * best
 
 

@@ -157,7 +157,7 @@ class HealthSection:
 
 
 #: gimbal_rt.ftc.pipeline.ESTIMATORS, named here so that reading a config does not import the
-#: FTC (scipy); tests/test_service_config.py ties the two.
+#: FTC; tests/test_service_config.py ties the two.
 FTC_ESTIMATORS = ("kinematic", "rls", "pinv")
 
 

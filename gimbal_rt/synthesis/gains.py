@@ -52,6 +52,8 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 FORMAT_VERSION = 1
+#: How close a gains file's control_model numbers must be to the model code's (relative).
+MODEL_REL_TOL = 1e-7
 
 # Observer model names recorded per link (ObserverLink.model).
 OBSERVER_MODELS = {
@@ -459,7 +461,9 @@ def _from_data(data: dict[str, Any], params: GimbalParams, source: str) -> Gains
             "--out FILE` for this model")
     g = gains_from_dict(data, cm.theta2, source)
     for (key, old), (_, new) in zip(g.model, model_numbers(cm), strict=True):
-        if not math.isclose(old, new, rel_tol=1e-9, abs_tol=1e-12):
+        # 1e-7: the bounds' local search stops within ~1e-9 of its optimum (L-BFGS-B's ftol
+        # where the shipped files were computed), a change of the model's code moves them more
+        if not math.isclose(old, new, rel_tol=MODEL_REL_TOL, abs_tol=1e-12):
             raise GainsError(
                 f"{source}: control_model.{key} = {old!r} but the model now computes {new!r}; "
                 "the control model changed since these gains were computed: re-run `gimbal-rt "
