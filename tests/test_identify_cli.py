@@ -110,6 +110,7 @@ def test_lowered_limit_crossed_ends_in_a_quick_stop(
     (["--from", "x.mcap", "--plant", "p.toml"], "--from"),
     (["--duration", "500"], "duration"),
     (["--max-velocity", "-1"], "limits.velocity"),
+    (["--log", "run.txt"], "--log run.txt: expected a file ending in .mcap"),
 ])
 def test_bad_options_one_line(argv: list[str], culprit: str, tmp_path: Path,
                               capsys: pytest.CaptureFixture[str], monkeypatch: Any) -> None:

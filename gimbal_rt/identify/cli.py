@@ -107,7 +107,7 @@ def _check(args: argparse.Namespace) -> None:
     if args.log is not None:
         from gimbal_rt.log.simlog import check_out
 
-        check_out(args.log)
+        check_out(args.log, "--log")
     check_writable(args.out, "--out")
     if args.report is not None:
         d = Path(args.report)

@@ -20,13 +20,13 @@ from gimbal_rt.log.sink import McapSink
 __all__ = ["run_scenario_logged"]
 
 
-def check_out(out: str | Path) -> Path:
-    """The ``--out`` file, checked before anything runs."""
+def check_out(out: str | Path, option: str = "--out") -> Path:
+    """The MCAP file ``option`` names, checked before anything runs."""
     p = Path(out)
     if p.suffix != ".mcap":
-        raise ValueError(f"--out {out}: expected a file ending in .mcap")
+        raise ValueError(f"{option} {out}: expected a file ending in .mcap")
     if not p.parent.is_dir():
-        raise ValueError(f"--out {out}: no such directory {p.parent}")
+        raise ValueError(f"{option} {out}: no such directory {p.parent}")
     return p
 
 

@@ -263,15 +263,34 @@ def client() -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def query_status(session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
-    for reply in session.get(f"gimbal/{GIMBAL}/status", timeout=timeout):
+def _query(session: zenoh.Session, key: str, body: dict[str, Any] | None,
+           timeout: float) -> dict[str, Any] | None:
+    """The first reply to a get on ``gimbal/<id>/<key>``, as JSON (None: no reply; an error
+    reply as {"ok": False, "error": ...})."""
+    payload = None if body is None else json.dumps(body)
+    for reply in session.get(f"gimbal/{GIMBAL}/{key}", payload=payload, timeout=timeout):
         if reply.ok is not None:
-            body: dict[str, Any] = json.loads(reply.ok.payload.to_string())
-            return body
-    raise RuntimeError("status: no answer")
+            out: dict[str, Any] = json.loads(reply.ok.payload.to_string())
+            return out
+        err = reply.err
+        return {"ok": False, "error": err.payload.to_string() if err is not None else "error"}
+    return None
 
 
-def service_config(tmp: Path, channel: str, priority: int) -> Path:
+def query_status(session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
+    body = _query(session, "status", None, timeout)
+    if body is None:
+        raise RuntimeError("status: no answer")
+    return body
+
+
+def command(session: zenoh.Session, body: dict[str, Any], timeout: float = 3.0
+            ) -> dict[str, Any]:
+    """A query on ``command`` (a goal, or a command) and its reply."""
+    return _query(session, "command", body, timeout) or {"ok": False, "error": "no reply"}
+
+
+def service_config(tmp: Path, channel: str, priority: int, missed_tpdo: int = 50) -> Path:
     """The installed file's settings (deploy/gimbal-rt.toml: the defaults, the cycle's CPU
     "last") but for the bus, the log folder, (explicitly) the priority, and the stop policy:
     this benchmark measures the loop's timing over whole runs, so overruns and late TPDOs are
@@ -287,7 +306,7 @@ def service_config(tmp: Path, channel: str, priority: int) -> Path:
                     f'channel = "{channel}"\n[zenoh]\nlisten = ["{ENDPOINT}"]\n'
                     f'[log]\ndirectory = "{tmp / "log"}"\n[realtime]\n'
                     + "".join(f"{line}\n" for line in realtime) + 'cpu = "last"\n'
-                    '[health]\nmissed_tpdo = 50\noverruns = 0\n[fieldbus]\n'
+                    f'[health]\nmissed_tpdo = {missed_tpdo}\noverruns = 0\n[fieldbus]\n'
                     + "".join(f"{line}\n" for line in fieldbus))
     return path
 
@@ -551,9 +570,10 @@ def pointing_rms_deg(logs: list[Path], cycles: int) -> dict[str, Any]:
 
 def pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
     """The goals of ``scenario`` (tests/bench/pointing.toml) through ``gimbal-rt run`` against
-    a ``drive-emulator --scenario`` of it, sent as one queue the moment the service is ready;
-    then through ``sim --bus external`` in lockstep against another such emulator; the
-    pointing error of both from their logs (:func:`pointing_rms_deg`)."""
+    a ``drive-emulator --scenario`` of it, sent as ``command`` queries (each reply says it was
+    taken) the moment the service is ready; then through ``sim --bus external`` in lockstep
+    against another such emulator; the pointing error of both from their logs
+    (:func:`pointing_rms_deg`)."""
     try:
         return _pointing(tmp, scenario, priority)
     except Exception as exc:
@@ -575,16 +595,14 @@ def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
                      emulator_args=("--scenario", str(ROOT / scenario))) as rig:
         session = rig.session
         assert session is not None
-        load = Load(session)  # its events subscriber counts the goals accepted
-        sub = session.declare_subscriber(f"gimbal/{GIMBAL}/events", load._event)
-        for g in scen["goal"]:
-            session.put(f"gimbal/{GIMBAL}/goal", json.dumps(
-                {"target": g["target"], "tilt": g.get("tilt", 0.0), "arrive": g["arrive"],
-                 "queue": bool(g.get("queue", False))}))
-            load.sent += 1
+        # as command queries: each reply says the goal was taken (a put, or an event
+        # published before this session's subscriber reached the router, can be lost)
+        replies = [command(session, {"target": g["target"], "tilt": g.get("tilt", 0.0),
+                                     "arrive": g["arrive"],
+                                     "queue": bool(g.get("queue", False))})
+                   for g in scen["goal"]]
         time.sleep(duration + 1.0)
         status = query_status(session)
-        sub.undeclare()
         rig.stop()
     rt = pointing_rms_deg(sorted((run_dir / "log").glob("*.mcap")), cycles)
     ls = lockstep(tmp, scenario, "pointing-lockstep", "239.74.163.10")
@@ -593,7 +611,9 @@ def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
     lk = pointing_rms_deg([Path(ls["log"])], cycles)
     t = status.get("timing", {})
     return {"scenario": scenario, "realtime": rt, "lockstep": lk,
-            "goals_sent": load.sent, "goals_accepted": load.figures()["goals_accepted"],
+            "goals_sent": len(replies), "goals_accepted": sum(r.get("ok") is True
+                                                              for r in replies),
+            "refusals": [r for r in replies if r.get("ok") is not True],
             "sim_summary_rms_deg": ls.get("pointing_rms_deg"), "state": status.get("state"),
             "faults": status.get("faults"),
             "timing": {k: t.get(k) for k in ("cycles", "misses", "overruns", "stalls",

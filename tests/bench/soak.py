@@ -15,6 +15,8 @@ process, beside it) and asserts:
 - RSS stays within 5 MB of its value after the warm-up (``WARMUP_S``, or a tenth of a shorter
   run) until the end;
 - RSS <= 200 MiB throughout;
+- the loop worked to the end: the gimbal holding or moving, no fault, >= 90 % of the goals
+  taken (a faulted loop computes little, and its memory and lateness are not a working one's);
 - lateness p99 over the last 10 minutes <= 1.2 x the first 10 after the warm-up (every cycle's
   ``lateness_us`` from the log's ``/gimbal/cycle``, pooled by the cycle numbers ``status``
   gave at the windows' edges). A run shorter than 20 minutes plus the warm-up compares its
@@ -49,6 +51,12 @@ RSS_MAX_MIB = 200.0
 P99_RATIO = 1.2
 CHANNEL = "239.74.163.10"
 READY_S = 90.0  # s to the ready line: the drives boot over a bus a loaded VM delays
+#: TPDO1s missing in a row before a stop: the config's largest. This VM stalls for tens of ms
+#: now and then (docs/benchmarks.md "Soak"), and the benchmark's 50 stops the loop within an
+#: hour; the soak measures an hour of a working loop, the stops are tested elsewhere
+#: (rt_service.service_config).
+MISSED_TPDO = 1000
+GOALS_TAKEN = 0.9  # of the goals sent, at least: the loop worked to the end
 
 
 def soak_seconds(env: dict[str, str]) -> float:
@@ -137,7 +145,7 @@ def session(seconds: float) -> dict[str, Any]:
     prio = _priority()
     with tempfile.TemporaryDirectory(prefix="gimbal-soak-") as d:
         tmp = Path(d)
-        config = rs.service_config(tmp, CHANNEL, prio)
+        config = rs.service_config(tmp, CHANNEL, prio, missed_tpdo=MISSED_TPDO)
         with rs.service_rig(tmp, "soak", CHANNEL, config, prio - 1, ready_s=READY_S) as rig:
             assert rig.session is not None
             pid = rig.svc.p.pid
@@ -186,6 +194,8 @@ def session(seconds: float) -> dict[str, Any]:
             "lateness_p99_us": p99,
             "lateness_p50_us": {n: percentile(v, 50) if v else None for n, v in late.items()},
             "log_files": files, "timing": status.get("timing"), "state": status.get("state"),
+            "faults": status.get("faults"),
+            "stops": [e for e in load.events if e.get("kind") == "quick_stop"][:3],
             **load.figures(), "exit_code": rc, "exit_s": took}
 
 
@@ -194,7 +204,12 @@ def verdicts(res: dict[str, Any]) -> list[tuple[str, bool]]:
     p99 = res["lateness_p99_us"]
     first, last = p99["first"], p99["last"]
     ok_p99 = first is not None and last is not None and last <= P99_RATIO * first
+    taken = res["goals_accepted"] >= GOALS_TAKEN * res["goals_sent"]
     return [
+        (f"BENCH soak_loop_worked: state {res['state']} at the end, faults {res['faults']}, "
+         f"{res['goals_accepted']} of {res['goals_sent']} goals accepted (budget holding or "
+         f"moving, no fault, >= {GOALS_TAKEN:.0%}); the first stops: {res['stops']}",
+         res["state"] in ("holding", "moving") and not res["faults"] and taken),
         (f"BENCH soak_rss_drift: {res['rss_drift_mb']:.2f} MB from {res['rss_warm_mib']:.1f} "
          f"MiB after the warm-up (budget {RSS_DRIFT_MB:g} MB)",
          res["rss_drift_mb"] <= RSS_DRIFT_MB),

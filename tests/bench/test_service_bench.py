@@ -164,7 +164,8 @@ def _print(res: dict[str, Any]) -> None:
     elif f:
         print(f"{'udp floor':<14}{f['cycles']:>8}{f['p50_us']:>9.0f}{f['p99_us']:>9.0f}"
               f"{f['max_us']:>10.0f}{f['slow']:>8}   (round trip ping -> 3 frames, python-can "
-              f"only; misses: > {f['slow_us']} us, {f['lost']} lost)")
+              f"only; misses: > {f['slow_us']} us, {f['lost']} lost; the pinger's CPU "
+              f"{f.get('cpu_per_cycle_us', float('nan')):.0f} us/cycle)")
     for run in [res[n] for n in ("main", "windows") if n in res]:
         if "error" in run:
             print(f"{run['tag']:<14}error: {run['error']}")
@@ -266,8 +267,10 @@ def test_bench_service_cpu_per_cycle(session: dict[str, Any]) -> None:
     _timing(run)
     top = ", ".join(f"{name} {us:.0f}" for name, us in
                     (run.get("thread_cpu_per_cycle_us") or {}).items())
+    floor = session.get("transport", {}).get("cpu_per_cycle_us", float("nan"))
     check("service_cpu_per_cycle", "mean", float(run["cpu_per_cycle_us"]), 250.0,
-          note=f"{run['cycles_measured']} cycles; by thread (us/cycle): {top}"
+          note=f"{run['cycles_measured']} cycles; by thread (us/cycle): {top}; the udp "
+               f"floor's pinger (1 frame out, 3 in, python-can only) {floor:.0f} us/cycle"
                f"{_regression(session)}")
 
 
@@ -339,9 +342,10 @@ def test_bench_service_pointing_vs_lockstep(session: dict[str, Any]) -> None:
         pytest.fail(f"pointing: the service stopped (state {pt['state']}, faults "
                     f"{pt['faults']}): {pt}")
     rt, ls = pt["realtime"], pt["lockstep"]
-    # the same goal sequence only if the service took every goal (a loaded host drops puts)
+    # the same goal sequence only if the service took every goal (each a command query)
     assert pt["goals_accepted"] == pt["goals_sent"], (
-        f"pointing: {pt['goals_accepted']} of {pt['goals_sent']} goals accepted")
+        f"pointing: {pt['goals_accepted']} of {pt['goals_sent']} goals accepted: "
+        f"{pt['refusals']}")
     assert ls["missing"] == 0, f"the lockstep log lacks {ls['missing']} cycles"
     assert rt["missing"] <= 0.01 * (rt["cycles"] + rt["missing"]), rt  # the log kept up
     check("service_pointing_vs_lockstep", "rms", rt["rms_deg"], 1.2 * ls["rms_deg"],
