@@ -57,6 +57,7 @@ import zenoh
 from rt import run_cyclictest
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests"))  # tests/helpers: plain zenoh queries, the kinematics
 BIN = Path(sys.executable).parent
 GIMBAL = "g1"
 ENDPOINT = "tcp/127.0.0.1:7447"  # the service's default; the namespace is private
@@ -263,31 +264,22 @@ def client() -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def _query(session: zenoh.Session, key: str, body: dict[str, Any] | None,
-           timeout: float) -> dict[str, Any] | None:
-    """The first reply to a get on ``gimbal/<id>/<key>``, as JSON (None: no reply; an error
-    reply as {"ok": False, "error": ...})."""
-    payload = None if body is None else json.dumps(body)
-    for reply in session.get(f"gimbal/{GIMBAL}/{key}", payload=payload, timeout=timeout):
-        if reply.ok is not None:
-            out: dict[str, Any] = json.loads(reply.ok.payload.to_string())
-            return out
-        err = reply.err
-        return {"ok": False, "error": err.payload.to_string() if err is not None else "error"}
-    return None
-
-
 def query_status(session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]:
-    body = _query(session, "status", None, timeout)
-    if body is None:
-        raise RuntimeError("status: no answer")
+    from helpers.net import query
+
+    body = query(session, f"gimbal/{GIMBAL}/status", None, timeout)
+    if not isinstance(body, dict) or "zenoh_error" in body:
+        raise RuntimeError(f"status: no answer ({body})")
     return body
 
 
 def command(session: zenoh.Session, body: dict[str, Any], timeout: float = 3.0
             ) -> dict[str, Any]:
     """A query on ``command`` (a goal, or a command) and its reply."""
-    return _query(session, "command", body, timeout) or {"ok": False, "error": "no reply"}
+    from helpers.net import query
+
+    reply = query(session, f"gimbal/{GIMBAL}/command", body, timeout)
+    return reply if isinstance(reply, dict) else {"ok": False, "error": "no reply"}
 
 
 def service_config(tmp: Path, channel: str, priority: int, missed_tpdo: int = 50) -> Path:
@@ -539,7 +531,6 @@ def pointing_rms_deg(logs: list[Path], cycles: int) -> dict[str, Any]:
     in that span are counted, not filled."""
     from mcap.reader import make_reader
 
-    sys.path.insert(0, str(ROOT / "tests"))
     from helpers.pointing import angle_deg, optical_axis_world
 
     rows: dict[int, tuple[list[float], list[float]]] = {}
