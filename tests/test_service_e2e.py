@@ -142,10 +142,15 @@ def driver(out: Path) -> None:
         def err(st: dict[str, Any]) -> float:
             return angle_deg(optical_axis_world(st["q"]), TARGET)
 
-        if ok:  # reached: a published pose within 0.5 deg by 3 s after that (a loaded VM lags)
-            _until(lambda: err(states[-1]) < 0.5 or states[-1]["t"] >= t_arrive + 3.5, 10)
+        # Reached: a published pose within 0.5 deg, by 8 s of cycle time after the arrival. On
+        # a loaded host the drives' answers come cycles late (the relaxed health limits let the
+        # loop run on), and CI once saw 16.6 deg at 3.5 s after it; ``trace`` shows the way.
+        if ok:
+            _until(lambda: err(states[-1]) < 0.5 or states[-1]["t"] >= t_arrive + 8, 60)
         last = states[-1] if states else {}
-        step("goal", reply=reply, state=last,
+        trace = [(round(st["t"], 3), round(err(st), 3), st.get("state")) for st in states[::25]
+                 if None not in st.get("q", [None])]
+        step("goal", reply=reply, state=last, trace=trace,
              error_deg=angle_deg(optical_axis_world(last["q"]), TARGET)
              if ok and None not in last.get("q", [None]) else None)
 
@@ -258,8 +263,12 @@ def test_service_end_to_end_in_a_private_namespace(tmp_path: Path) -> None:
     # drives gone: quick stop within 100 ms of cycle time after they fell silent
     k = res["killed"]
     assert k["got"] and k["quick_stop"] is not None, why
-    assert re.fullmatch(r"node [123]: 80 TPDO1 missing in a row", k["quick_stop"]["cause"]), why
-    # cycles are 1 ms: 80 (the configured limit) measured, the issue's 100 ms the bound
+    # found by the TPDO1 rule (80 cycles, the configured limit) or, on a host so loaded that
+    # 300 ms pass before 80 cycles have run, by the heartbeat consumer (3 x 100 ms)
+    cause = k["quick_stop"]["cause"]
+    assert re.fullmatch(r"node [123]: (80 TPDO1 missing in a row|heartbeat lost \(.*\))",
+                        cause), why
+    # cycles are 1 ms (k numbers the cycles that ran): the issue's 100 ms the bound
     assert 0 < k["quick_stop"]["k"] - k["k_silent"] <= 100, why
     st = k["status"]
     assert st is not None and st["ok"] is True and st["state"] == "fault", why
