@@ -521,6 +521,27 @@ def test_a_missing_tpdo1_is_bridged_and_counted(mode: str) -> None:
     assert np.all(np.abs(seen[1:3] - truth[1:3]) <= 2.0 * sensor_err + 2e-4)
 
 
+@pytest.mark.parametrize("estimator", ["kinematic", "rls"])
+def test_bridged_runs_are_no_sensor_fault(estimator: str) -> None:
+    """Healthy sensors, TPDO1s lost now and then while the gimbal moves (a loaded bus): the
+    FTC must keep every estimate at the healthy sensor (gamma 1, offset 0: nothing injected).
+    Bridging on the observer's position put its model error (0.8 mrad on the emulated
+    gimbal) into the readings for the bridged cycles, a jump there and back that the
+    kinematic estimator took for a fault (gamma 0.97, offset -7 mrad, the service bench)."""
+    sc = _sc(duration=3.0, controller={"mode": "lpv-ftc"}, ftc={"estimator": estimator},
+             goal=[{"at": 1.2, "target": [1.0, 1.0, 0.5], "tilt": 0.1, "arrive": 1.5}])
+    hw = _Bench(sc)
+    # 1, 2 or 3 cycles lost on one axis or all, every 37 cycles from the grace's end on
+    hw.stale = {k + j: ({1} if n % 2 else {0, 1, 2})
+                for n, k in enumerate(range(1100, 2900, 37)) for j in range(1 + n % 3)}
+    c, ev, rec = _cycle(sc, hw)
+    c.run(sc.cycles)
+    r = rec.record
+    assert c.bridged >= 100 and c.state.running
+    est = np.concatenate([r.gamma_q - 1.0, r.offset_q, r.gamma_qd - 1.0, r.offset_qd], axis=1)
+    assert np.max(np.abs(est[1000:])) == 0.0, np.argwhere(est[1000:] != 0.0)[:5] + [1000, 0]
+
+
 # ---------------------------------------------------------------------------- clocks, timing
 def test_timing_stats_percentiles_and_fixed_memory() -> None:
     ts = TimingStats()

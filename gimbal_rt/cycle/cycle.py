@@ -22,7 +22,8 @@ Owns :class:`Cycle`: per cycle k, on the clock it is handed,
    ``hardware.enabled`` (a cause instead: event ``enable_failed``); N cycles skipped by
    stalls in a row are a cause too (cycles that ran late are counted: they still controlled);
 4. a stale measurement (``hardware.fresh[i]`` False: its TPDO1 did not come) bridged for this
-   cycle by the observer's prediction (FTC modes; else the last value advanced by its rate);
+   cycle by the last reading advanced by a velocity (FTC modes: the observer's, in the
+   sensors' scale; else the reading's own);
    one ``bridged`` event when bridging starts on an axis and one when it ends (with the
    number of cycles), counts in ``status()``;
 5. the reference (planner, or the spec's setpoint steps, plus sines), the optional model
@@ -1051,13 +1052,15 @@ class Cycle:
                     self._bridge_end(k, i)
                 continue
             ax = ftc.axes[i] if ftc is not None else None
+            q_last = qb[i] if prev[i] else qm[i]
             if ax is not None and ax.k > 0:
-                # The measurement the observer expects at SYNC k (as its residual does).
-                full, eq, ev = ax.full, ax.est_q, ax.est_qd
-                qb[i] = eq.gamma * (full.q + full.v * dt) + eq.offset
-                qdb[i] = ev.gamma * full.v + ev.offset
+                # The sensor's own track advanced by the observer's velocity, in the sensors'
+                # scale: never the observer's position, which carries the model's error (a
+                # jump there and back at the bridge's ends reads as a sensor fault).
+                v, eq, ev = ax.full.v, ax.est_q, ax.est_qd
+                qb[i] = q_last + eq.gamma * v * dt
+                qdb[i] = ev.gamma * v + ev.offset
             else:
-                q_last = qb[i] if prev[i] else qm[i]
                 v_last = qdb[i] if prev[i] else qdm[i]
                 qb[i] = q_last + v_last * dt
                 qdb[i] = v_last

@@ -588,12 +588,18 @@ def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
         assert session is not None
         # as command queries: each reply says the goal was taken (a put, or an event
         # published before this session's subscriber reached the router, can be lost)
+        k0 = int(query_status(session)["k"])
         replies = [command(session, {"target": g["target"], "tilt": g.get("tilt", 0.0),
                                      "arrive": g["arrive"],
                                      "queue": bool(g.get("queue", False))})
                    for g in scen["goal"]]
-        time.sleep(duration + 1.0)
+        # k numbers the cycles that ran (a stall's skipped ones have none): the span is in
+        # cycles, as lockstep's, whatever wall time it takes (at most three times it)
+        end = time.monotonic() + 3 * duration
         status = query_status(session)
+        while int(status["k"]) < k0 + cycles + 100 and time.monotonic() < end:
+            time.sleep(0.5)
+            status = query_status(session)
         rig.stop()
     rt = pointing_rms_deg(sorted((run_dir / "log").glob("*.mcap")), cycles)
     ls = lockstep(tmp, scenario, "pointing-lockstep", "239.74.163.10")
