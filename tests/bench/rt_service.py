@@ -526,24 +526,27 @@ def _lockstep(tmp: Path, scenario: str, tag: str, channel: str) -> dict[str, Any
 def pointing_rms_deg(logs: list[Path], cycles: int) -> dict[str, Any]:
     """RMS and max (deg) of the angle between the optical axes of ``q_meas`` and ``q_ref``
     (tests/helpers/pointing.py: the thesis' kinematics, not gimbal_rt's) over ``cycles``
-    logged cycles from the one before the reference first moves (the goals' receipt: cycle 0
-    of a lockstep run, whenever the goals came in a real-time one); the cycles the log lacks
-    in that span are counted, not filled."""
+    logged cycles from the first goal's acceptance (its ``goal_accepted`` on /gimbal/goal);
+    the cycles the log lacks in that span are counted, not filled."""
     from mcap.reader import make_reader
 
     from helpers.pointing import angle_deg, optical_axis_world
 
     rows: dict[int, tuple[list[float], list[float]]] = {}
+    accepted: list[int] = []
     for path in logs:
         with open(path, "rb") as f:
-            for _s, _c, msg in make_reader(f).iter_messages(topics=["/gimbal/cycle"]):
+            for _s, ch, msg in make_reader(f).iter_messages(topics=["/gimbal/cycle",
+                                                                    "/gimbal/goal"]):
                 row = json.loads(msg.data)
-                rows[int(row["cycle"])] = (row["q_ref"], row["q_meas"])
-    ks = sorted(rows)
-    start = next((a for a, b in zip(ks, ks[1:], strict=False)
-                  if b == a + 1 and rows[b][0] != rows[a][0]), None)
-    if start is None:
-        raise RuntimeError("pointing: the reference never moved in the log")
+                if ch.topic == "/gimbal/goal":
+                    if row.get("kind") == "goal_accepted":
+                        accepted.append(int(row["cycle"]))
+                else:
+                    rows[int(row["cycle"])] = (row["q_ref"], row["q_meas"])
+    if not accepted:
+        raise RuntimeError("pointing: no goal_accepted in the log")
+    start = min(accepted)
     sq, worst, n = 0.0, 0.0, 0
     for k in range(start, start + cycles):
         if k not in rows:
@@ -554,7 +557,7 @@ def pointing_rms_deg(logs: list[Path], cycles: int) -> dict[str, Any]:
         worst = max(worst, a)
         n += 1
     if n == 0:
-        raise RuntimeError("pointing: no logged cycle after the reference moved")
+        raise RuntimeError("pointing: no logged cycle after the first goal")
     return {"rms_deg": math.sqrt(sq / n), "max_deg": worst, "cycles": n, "first": start,
             "missing": cycles - n}
 
@@ -562,9 +565,9 @@ def pointing_rms_deg(logs: list[Path], cycles: int) -> dict[str, Any]:
 def pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
     """The goals of ``scenario`` (tests/bench/pointing.toml) through ``gimbal-rt run`` against
     a ``drive-emulator --scenario`` of it, sent as ``command`` queries (each reply says it was
-    taken) the moment the service is ready; then through ``sim --bus external`` in lockstep
-    against another such emulator; the pointing error of both from their logs
-    (:func:`pointing_rms_deg`)."""
+    taken) once the service has run as many cycles as the first goal's ``at``; then through
+    ``sim --bus external`` in lockstep against another such emulator; the pointing error of
+    both from their logs (:func:`pointing_rms_deg`)."""
     try:
         return _pointing(tmp, scenario, priority)
     except Exception as exc:
@@ -578,7 +581,8 @@ def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
     with open(ROOT / scenario, "rb") as f:
         scen = tomllib.load(f)
     duration = float(scen["duration"])
-    cycles = round(duration * 1000) - 1  # the lockstep run logs cycles 0 .. duration - 1
+    k_goals = round(float(scen["goal"][0]["at"]) * 1000)  # every goal sent at the first's
+    cycles = round(duration * 1000) - 1 - k_goals  # lockstep logs cycles 0 .. duration - 1
     run_dir = tmp / "pointing"
     run_dir.mkdir()
     config = service_config(run_dir, channel, priority)
@@ -588,14 +592,19 @@ def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
         assert session is not None
         # as command queries: each reply says the goal was taken (a put, or an event
         # published before this session's subscriber reached the router, can be lost)
-        k0 = int(query_status(session)["k"])
+        status = query_status(session)
+        end = time.monotonic() + 30.0
+        while int(status["k"]) < k_goals and time.monotonic() < end:  # the same hold first
+            time.sleep(0.05)
+            status = query_status(session)
+        k0 = int(status["k"])
         replies = [command(session, {"target": g["target"], "tilt": g.get("tilt", 0.0),
                                      "arrive": g["arrive"],
                                      "queue": bool(g.get("queue", False))})
                    for g in scen["goal"]]
         # k numbers the cycles that ran (a stall's skipped ones have none): the span is in
         # cycles, as lockstep's, whatever wall time it takes (at most three times it)
-        end = time.monotonic() + 3 * duration
+        end = time.monotonic() + 3 * (duration - k_goals / 1000)
         status = query_status(session)
         while int(status["k"]) < k0 + cycles + 100 and time.monotonic() < end:
             time.sleep(0.5)

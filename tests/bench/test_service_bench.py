@@ -23,7 +23,7 @@ Budgets (issues [R], [H] #24), the figures from the service's own ``status`` (do
   real time;
 - what a user sees: the goals of tests/bench/pointing.toml through ``run`` against the
   emulator process and through lockstep ``sim --bus external``: pointing error RMS in real
-  time <= 1.2 x lockstep.
+  time <= 0.6 x lockstep (the test's docstring says why).
 
 ``GIMBAL_BENCH_REGRESSION`` (regression.py) puts a known regression back for the session, to
 see the budget it is meant to fail fail.
@@ -332,8 +332,13 @@ def test_bench_service_goal_flood_moves_lateness_little(session: dict[str, Any])
 def test_bench_service_pointing_vs_lockstep(session: dict[str, Any]) -> None:
     """What a user sees (issue [H] #24): the goals of tests/bench/pointing.toml through
     ``gimbal-rt run`` against the emulator process and through ``sim --bus external`` in
-    lockstep; the pointing error RMS in real time <= 1.2 x lockstep (both from their logs, by
-    tests/helpers/pointing.py's kinematics)."""
+    lockstep; the pointing error RMS in real time <= 0.6 x lockstep (both from their logs, by
+    tests/helpers/pointing.py's kinematics, from the first goal's acceptance). Lockstep is the
+    worse of the two on this scenario: its hold hunts by about 1 mrad on link 2 (the torque
+    quantum against the integrators; the busless sim alike, 0.0056-0.0136 deg with the goals'
+    start), which the real-time run's jitter breaks up. Real time measured 0.23-0.25 x
+    lockstep, 0.6 x is a little over twice that; bridging on the observer's position (the FTC
+    then took the model's error for sensor faults) measured 0.73-1.28 x."""
     _need(session, "pointing")
     pt = session["pointing"]
     if "error" in pt:
@@ -348,8 +353,8 @@ def test_bench_service_pointing_vs_lockstep(session: dict[str, Any]) -> None:
         f"{pt['refusals']}")
     assert ls["missing"] == 0, f"the lockstep log lacks {ls['missing']} cycles"
     assert rt["missing"] <= 0.01 * (rt["cycles"] + rt["missing"]), rt  # the log kept up
-    check("service_pointing_vs_lockstep", "rms", rt["rms_deg"], 1.2 * ls["rms_deg"],
-          unit="deg", note=f"1.2 x lockstep {ls['rms_deg']:.5f} deg (sim's own summary "
+    check("service_pointing_vs_lockstep", "rms", rt["rms_deg"], 0.6 * ls["rms_deg"],
+          unit="deg", note=f"0.6 x lockstep {ls['rms_deg']:.5f} deg (sim's own summary "
                            f"{pt['sim_summary_rms_deg']:.5f}); max {rt['max_deg']:.4f} vs "
                            f"{ls['max_deg']:.4f} deg over {rt['cycles']} cycles; the run's "
                            f"timing {pt['timing']}{_regression(session)}")
