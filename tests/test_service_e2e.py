@@ -142,11 +142,13 @@ def driver(out: Path) -> None:
         def err(st: dict[str, Any]) -> float:
             return angle_deg(optical_axis_world(st["q"]), TARGET)
 
-        # Reached: a published pose within 0.5 deg, by 8 s of cycle time after the arrival. On
-        # a loaded host the drives' answers come cycles late (the relaxed health limits let the
-        # loop run on), and CI once saw 16.6 deg at 3.5 s after it; ``trace`` shows the way.
+        # Reached: a published pose within 0.5 deg by 3.5 s of cycle time after the arrival
+        # (``trace``: the way there). On a loaded host TPDO1s come late and are bridged: when
+        # bridging put the observer's model error into the readings, the FTC took it for
+        # sensor faults, and CI saw 16.6 deg at 3.5 s (63-77 deg at the arrival with four CPU
+        # hogs here; 0.004 deg since, docs/benchmarks.md "The pointing budget").
         if ok:
-            _until(lambda: err(states[-1]) < 0.5 or states[-1]["t"] >= t_arrive + 8, 60)
+            _until(lambda: err(states[-1]) < 0.5 or states[-1]["t"] >= t_arrive + 3.5, 10)
         last = states[-1] if states else {}
         trace = [(round(st["t"], 3), round(err(st), 3), st.get("state")) for st in states[::25]
                  if None not in st.get("q", [None])]
