@@ -356,6 +356,11 @@ def run(out: Path, only: Sequence[str] = (), queries: int = 2000) -> list[dict[s
                                    f"seen (+ <= 20 ms between states)") if lost is not None \
                     else "log not recovered"
             cells = summarise(f.name, lr, quiet)
+            if lr.get("recovered_before"):  # the row before left the service out of HOLDING
+                rb = lr["recovered_before"]
+                cells["happened"] = (f"(fault_reset x{rb['tries']} before the row, "
+                                     f"{'holding' if rb['held'] else 'NOT holding'}) "
+                                     + cells["happened"])
             row |= cells
             row["figures"] = lr
             row["status"] = "pass" if cells["safe"] else "FAIL"
@@ -376,7 +381,10 @@ def run(out: Path, only: Sequence[str] = (), queries: int = 2000) -> list[dict[s
     lines = [f"Host {host['factor']} x slower than the calm build machine (reference loop "
              f"{host['reference_us']} us against {host['calm_us']}). "
              f"Quiet lateness p99 (median of the quiet windows {quiet_all} us): {quiet} us; "
-             f"live session {live.get('seconds')} s.", "",
+             f"live session {live.get('seconds')} s."
+             + (f" Not holding at start: fault_reset x{rs['tries']}, "
+                f"{'holding' if rs['held'] else 'NOT holding'}."
+                if (rs := (live.get("setup") or {}).get("recovered_at_start")) else ""), "",
              "| fault | injected through | what happened | loop timing | lost | ended safe |",
              "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:

@@ -828,6 +828,10 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
             return res
         rig.connect()
         time.sleep(1.0)
+        # A cold emulator behind the bus filter can miss the service's first walk, which then
+        # stays up in fault ("fault_reset or enable to retry"): the operator's retry first.
+        if rig.status().get("state") != "holding":
+            res["setup"]["recovered_at_start"] = rig.recover()
         plan: list[tuple[str, Callable[[], dict[str, Any]]]] = [
             ("quiet", lambda: row_quiet(rig)),
             # second, from the pose the session starts at (row_sensor_fault says why)
@@ -846,12 +850,20 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
         for name, fn in plan:
             if only and name not in only and name != "quiet":
                 continue
+            # each row from HOLDING: a row that ended in fault (said in its own row) must not
+            # run the next one's fault on a loop that is not closed
+            before = None
+            if rig.svc.p.poll() is None and rig.status().get("state") not in ("holding",
+                                                                                "moving"):
+                before = rig.recover()
             t0 = time.monotonic()
             try:
                 res["rows"][name] = fn()
             except Exception as exc:  # a row that breaks is a finding, the others go on
                 res["rows"][name] = {"error": f"{type(exc).__name__}: {exc}", "safe": False}
             res["rows"][name]["seconds"] = round(time.monotonic() - t0, 1)
+            if before is not None:
+                res["rows"][name]["recovered_before"] = before
             if rig.svc.p.poll() is not None and name != "service-sigkill":
                 res["rows"][name]["service_died"] = rig.svc.p.returncode
     finally:
