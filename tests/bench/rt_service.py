@@ -273,6 +273,18 @@ def query_status(session: zenoh.Session, timeout: float = 3.0) -> dict[str, Any]
     return body
 
 
+def wait_cycle(session: zenoh.Session, k: int, timeout: float, step: float
+               ) -> dict[str, Any]:
+    """``status`` once the service has run cycle ``k`` (``k`` numbers the cycles that ran: a
+    stall's skipped ones have none), or the last one after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    status = query_status(session)
+    while int(status["k"]) < k and time.monotonic() < end:
+        time.sleep(step)
+        status = query_status(session)
+    return status
+
+
 def command(session: zenoh.Session, body: dict[str, Any], timeout: float = 3.0
             ) -> dict[str, Any]:
     """A query on ``command`` (a goal, or a command) and its reply."""
@@ -592,23 +604,13 @@ def _pointing(tmp: Path, scenario: str, priority: int) -> dict[str, Any]:
         assert session is not None
         # as command queries: each reply says the goal was taken (a put, or an event
         # published before this session's subscriber reached the router, can be lost)
-        status = query_status(session)
-        end = time.monotonic() + 30.0
-        while int(status["k"]) < k_goals and time.monotonic() < end:  # the same hold first
-            time.sleep(0.05)
-            status = query_status(session)
-        k0 = int(status["k"])
+        k0 = int(wait_cycle(session, k_goals, 30.0, 0.05)["k"])  # the same hold first
         replies = [command(session, {"target": g["target"], "tilt": g.get("tilt", 0.0),
                                      "arrive": g["arrive"],
                                      "queue": bool(g.get("queue", False))})
                    for g in scen["goal"]]
-        # k numbers the cycles that ran (a stall's skipped ones have none): the span is in
-        # cycles, as lockstep's, whatever wall time it takes (at most three times it)
-        end = time.monotonic() + 3 * (duration - k_goals / 1000)
-        status = query_status(session)
-        while int(status["k"]) < k0 + cycles + 100 and time.monotonic() < end:
-            time.sleep(0.5)
-            status = query_status(session)
+        # the span in cycles, as lockstep's, whatever wall time it takes (at most three times)
+        status = wait_cycle(session, k0 + cycles + 100, 3 * (duration - k_goals / 1000), 0.5)
         rig.stop()
     rt = pointing_rms_deg(sorted((run_dir / "log").glob("*.mcap")), cycles)
     ls = lockstep(tmp, scenario, "pointing-lockstep", "239.74.163.10")

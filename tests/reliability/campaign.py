@@ -381,10 +381,7 @@ def run(out: Path, only: Sequence[str] = (), queries: int = 2000) -> list[dict[s
     lines = [f"Host {host['factor']} x slower than the calm build machine (reference loop "
              f"{host['reference_us']} us against {host['calm_us']}). "
              f"Quiet lateness p99 (median of the quiet windows {quiet_all} us): {quiet} us; "
-             f"live session {live.get('seconds')} s."
-             + (f" Not holding at start: fault_reset x{rs['tries']}, "
-                f"{'holding' if rs['held'] else 'NOT holding'}."
-                if (rs := (live.get("setup") or {}).get("recovered_at_start")) else ""), "",
+             f"live session {live.get('seconds')} s.", "",
              "| fault | injected through | what happened | loop timing | lost | ended safe |",
              "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:

@@ -828,10 +828,6 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
             return res
         rig.connect()
         time.sleep(1.0)
-        # A cold emulator behind the bus filter can miss the service's first walk, which then
-        # stays up in fault ("fault_reset or enable to retry"): the operator's retry first.
-        if rig.status().get("state") != "holding":
-            res["setup"]["recovered_at_start"] = rig.recover()
         plan: list[tuple[str, Callable[[], dict[str, Any]]]] = [
             ("quiet", lambda: row_quiet(rig)),
             # second, from the pose the session starts at (row_sensor_fault says why)
@@ -851,7 +847,9 @@ def session(out: Path, only: Sequence[str], queries: int, puts: int) -> dict[str
             if only and name not in only and name != "quiet":
                 continue
             # each row from HOLDING: a row that ended in fault (said in its own row) must not
-            # run the next one's fault on a loop that is not closed
+            # run the next one's fault on a loop that is not closed, nor the first on a
+            # service whose first walk a cold emulator behind the bus filter missed (it stays
+            # up in fault: "fault_reset or enable to retry")
             before = None
             if rig.svc.p.poll() is None and rig.status().get("state") not in ("holding",
                                                                                 "moving"):
