@@ -7,7 +7,9 @@ clock through ``lockstep_tick``)."""
 from __future__ import annotations
 
 import math
+import re
 import struct
+from collections.abc import Callable
 
 import can
 import pytest
@@ -98,6 +100,87 @@ def test_start_without_enable_then_enable_walks_in_the_cycles() -> None:
     # three transitions, each seen through TPDO2 (10 ms inhibit): 26 cycles measured
     assert master.enabled and 3 <= k <= 52, k
     assert master.drive_states() == ("OPERATION ENABLED",) * 3
+
+
+def _lagging_rig(channel: str, late: Callable[[int], frozenset[int]]) -> Cia402Master:
+    """Master and emulated drives on two virtual channels, a relay between them that holds the
+    TPDO1s of the nodes ``late(n)`` back by one SYNC at the n-th SYNC after enable() (a drive
+    process answering late: its TPDO1 carries the SYNC before the master's last, stale); the
+    TPDO2 statuswords pass at once, as everything else does. First walk's grace 0.2 s."""
+    emu = DriveEmulator(virtual_bus(channel + "-drives"))
+    to_drives = virtual_bus(channel + "-drives")
+    to_master = virtual_bus(channel)
+    held: list[can.Message] = []
+    syncs = [-1]  # SYNCs since enable() (-1: start-up)
+
+    def pump() -> None:
+        while held:
+            to_master.send(held.pop(0))
+        while (m := to_master.recv(0.0)) is not None:
+            to_drives.send(m)
+        emu.poll()
+        emu.lockstep_tick()
+        cobs = {0x180 + node for node in late(syncs[0])} if syncs[0] >= 0 else set()
+        while (m := to_drives.recv(0.0)) is not None:
+            if m.arbitration_id in cobs:
+                held.append(m)
+            else:
+                to_master.send(m)
+        if syncs[0] >= 0:
+            syncs[0] += 1
+    master = Cia402Master(MasterConfig(enable_grace=0.2), bus=virtual_bus(channel), pump=pump,
+                          report=None)
+    master.start(enable=False)
+    syncs[0] = 0
+    master.enable()
+    return master
+
+
+def test_the_walk_ends_only_with_every_drives_tpdo1_of_the_cycle() -> None:
+    """A drive whose TPDO2 says OPERATION ENABLED while its TPDO1s answer the SYNC before
+    (stale): the walk goes on, within the first walk's grace (0.2 s here) no cause; once the
+    TPDO1s are current again it ends, healthy. (The walk used to end on the statusword alone,
+    and the TPDO1 run the grace had tolerated was the cause in the next cycle.)"""
+    lag = 120  # SYNCs: longer than the walk (~26 cycles), shorter than the grace
+    master = _lagging_rig("h-lag", lambda n: frozenset({1}) if n < lag else frozenset())
+    for k in range(lag):
+        _cycle(master)
+        assert master.health() is None, (k, master.health())
+        assert not master.enabled, k
+    assert master.drive_states() == ("OPERATION ENABLED",) * 3  # the statuswords say so
+    assert master.fresh == [False, True, True]
+    _cycle(master, 2)
+    assert master.enabled and master.health() is None
+
+
+def test_a_drive_whose_tpdo1_stays_stale_is_found_at_the_graces_end() -> None:
+    """The same drive lagging for good: no walk's end, and at the grace's end (0.2 s, 200
+    cycles) the run of missing TPDO1s is the cause, naming the node."""
+    master = _lagging_rig("h-lag2", lambda n: frozenset({1}))
+    k = 0
+    while master.health() is None and k < 1000:
+        _cycle(master)
+        k += 1
+        assert not master.enabled
+    cause = master.health()
+    assert cause is not None and (cause.kind, cause.node) == (CauseKind.TPDO_MISSING, 1)
+    assert k == 200, k  # the grace: ceil(0.2 s / 1 ms)
+
+
+def test_a_walk_that_never_has_every_tpdo1_at_once_fails_at_its_timeout() -> None:
+    """Nodes 1 and 2 late on alternate SYNCs: no run reaches max_missed (3), no cycle has all
+    three positions; the walk fails at enable_timeout (1 s) naming a node that was late."""
+    master = _lagging_rig("h-lag3", lambda n: frozenset({1 + n % 2}))
+    k = 0
+    while master.health() is None and k < 2000:
+        _cycle(master)
+        k += 1
+        assert not master.enabled
+    cause = master.health()
+    assert cause is not None and cause.kind is CauseKind.ENABLE_FAILED, cause
+    assert k == 1000, k  # enable_timeout: 1 s of 1 ms cycles
+    assert re.fullmatch(r"node [12], enable: OPERATION ENABLED, but its TPDO1 of the cycle "
+                        r"\(0x6064:00 Position actual\) not received after 1 s", str(cause))
 
 
 def test_three_tpdo1_missing_in_a_row() -> None:

@@ -4,9 +4,12 @@ Owns the master's phase (what the controlwords of the next RPDOs do: off, enabli
 stopping, disabled), the controlword per node, the last statusword and its state per node,
 the walk's deadline and the first walk's grace. :meth:`DriveWalk.advance` sets the
 controlwords from the phase and the latest statuswords (fault reset on a rising edge of bit
-7, the path of CiA 402's state machine); a stop is a quick stop (0x605A: the ramp, then
-SWITCH ON DISABLED) until every power stage is off. Latches a drive that left OPERATION
-ENABLED and a walk that did not end there. Must not send (the coordinator packs the RPDOs).
+7, the path of CiA 402's state machine); the walk ends when every drive is OPERATION ENABLED
+and its TPDO1 of the cycle was used (the TPDO2 statusword alone does not say that the cycle
+has the drive's position: a lagging drive process answers its SYNCs late); a stop is a quick
+stop (0x605A: the ramp, then SWITCH ON DISABLED) until every power stage is off. Latches a
+drive that left OPERATION ENABLED and a walk that did not end there. Must not send (the
+coordinator packs the RPDOs).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ class DriveWalk:
     """The phase and controlwords of ``nodes`` (index i = position in ``nodes``)."""
 
     def __init__(self, nodes: Sequence[int], latch: CauseLatch, cycle: float,
-                 enable_timeout: float, enable_grace: float) -> None:
+                 enable_timeout: float, enable_grace: float, current: Sequence[bool]) -> None:
         n = len(nodes)
         self.nodes = tuple(nodes)
         self.phase = OFF
@@ -48,6 +51,7 @@ class DriveWalk:
         self._cycle = cycle
         self._enable_timeout = enable_timeout
         self._enable_grace = enable_grace
+        self._current = current  # per node: its TPDO1 of this cycle used (the tracker's list)
 
     def on_statusword(self, i: int, sw: int) -> None:
         if sw != self.statusword[i] or self.state[i] is None:
@@ -94,8 +98,10 @@ class DriveWalk:
             phase = self.phase = STOPPING  # a drive lost or restarted during the walk
         if phase == ENABLING:
             done = True
+            current = self._current
             for i, st in enumerate(states):
                 if st is State.OPERATION_ENABLED:
+                    done = done and current[i]
                     continue
                 done = False
                 cmd = path_to(st, State.OPERATION_ENABLED) if st is not None else None
@@ -108,7 +114,7 @@ class DriveWalk:
                 self.phase = ENABLED
             elif k >= self.walk_end:
                 bad = [i for i, st in enumerate(states) if st is not State.OPERATION_ENABLED]
-                if self._latch.cause is None:
+                if self._latch.cause is None and bad:
                     i = bad[0]
                     others = "".join(f"; node {self.nodes[j]} {label(states[j])}"
                                      for j in bad[1:])
@@ -118,6 +124,13 @@ class DriveWalk:
                         f"{label(states[i])} (0x{self.statusword[i]:04X}), not "
                         f"OPERATION ENABLED after {self._enable_timeout:g} s{others}",
                         node=self.nodes[i])
+                elif self._latch.cause is None:  # enabled, but the cycle has no position
+                    i = next(j for j, ok in enumerate(current) if not ok)
+                    self._latch.cause = Cause(
+                        CauseKind.ENABLE_FAILED,
+                        f"node {self.nodes[i]}, enable: OPERATION ENABLED, but its TPDO1 of "
+                        f"the cycle (0x6064:00 Position actual) not received after "
+                        f"{self._enable_timeout:g} s", node=self.nodes[i])
                 self.phase = STOPPING
             return
         if phase == STOPPING:

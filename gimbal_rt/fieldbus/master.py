@@ -211,11 +211,11 @@ class Cia402Master:
         self._sdo = SdoClient(self.dictionaries, link.send, link.wait)
         self._syncp = SyncProducer(cfg.sync_overflow, bus_echoes(self.bus))
         self._boots = boots = BootWatch(n)
-        self._walk = walk = DriveWalk(cfg.nodes, latch, cfg.cycle, cfg.enable_timeout,
-                                      cfg.enable_grace)
         self._hb = HeartbeatConsumer(cfg.nodes, cfg.heartbeat_ms, cfg.heartbeat_factor, latch)
         self._tpdo = tpdo = Tpdo1Tracker(cfg.nodes, cfg.cycle, cfg.max_missed, self._syncp,
                                          boots, latch)
+        self._walk = walk = DriveWalk(cfg.nodes, latch, cfg.cycle, cfg.enable_timeout,
+                                      cfg.enable_grace, tpdo.fresh)
         self._on_tpdo1 = tpdo.on_tpdo1  # bound once: the per-frame path
         # The services' lists, the same objects under the master's public names.
         self.statusword = walk.statusword
