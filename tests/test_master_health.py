@@ -18,7 +18,7 @@ from drive_emulator.cascade import SETTLING_TIME
 from drive_emulator.emulator import DriveEmulator, EmulatorConfig
 from gimbal_rt.fieldbus import Cia402Master, MasterConfig
 from gimbal_rt.fieldbus.hardware import FieldbusHardware
-from gimbal_rt.hardware import CauseKind
+from gimbal_rt.hardware import Cause, CauseKind
 from gimbal_rt.model import Plant
 from protocol.cia301 import NmtState
 from protocol.cia402 import Mode, State
@@ -136,6 +136,16 @@ def _lagging_rig(channel: str, late: Callable[[int], frozenset[int]]) -> Cia402M
     return master
 
 
+def _cycles_until_a_cause(master: Cia402Master, most: int = 2000) -> tuple[int, Cause | None]:
+    """Cycles until the master has a cause (at most ``most``), the walk never ended meanwhile."""
+    k = 0
+    while master.health() is None and k < most:
+        _cycle(master)
+        k += 1
+        assert not master.enabled, k
+    return k, master.health()
+
+
 def test_the_walk_ends_only_with_every_drives_tpdo1_of_the_cycle() -> None:
     """A drive whose TPDO2 says OPERATION ENABLED while its TPDO1s answer the SYNC before
     (stale): the walk goes on, within the first walk's grace (0.2 s here) no cause; once the
@@ -156,13 +166,7 @@ def test_the_walk_ends_only_with_every_drives_tpdo1_of_the_cycle() -> None:
 def test_a_drive_whose_tpdo1_stays_stale_is_found_at_the_graces_end() -> None:
     """The same drive lagging for good: no walk's end, and at the grace's end (0.2 s, 200
     cycles) the run of missing TPDO1s is the cause, naming the node."""
-    master = _lagging_rig("h-lag2", lambda n: frozenset({1}))
-    k = 0
-    while master.health() is None and k < 1000:
-        _cycle(master)
-        k += 1
-        assert not master.enabled
-    cause = master.health()
+    k, cause = _cycles_until_a_cause(_lagging_rig("h-lag2", lambda n: frozenset({1})))
     assert cause is not None and (cause.kind, cause.node) == (CauseKind.TPDO_MISSING, 1)
     assert k == 200, k  # the grace: ceil(0.2 s / 1 ms)
 
@@ -170,13 +174,7 @@ def test_a_drive_whose_tpdo1_stays_stale_is_found_at_the_graces_end() -> None:
 def test_a_walk_that_never_has_every_tpdo1_at_once_fails_at_its_timeout() -> None:
     """Nodes 1 and 2 late on alternate SYNCs: no run reaches max_missed (3), no cycle has all
     three positions; the walk fails at enable_timeout (1 s) naming a node that was late."""
-    master = _lagging_rig("h-lag3", lambda n: frozenset({1 + n % 2}))
-    k = 0
-    while master.health() is None and k < 2000:
-        _cycle(master)
-        k += 1
-        assert not master.enabled
-    cause = master.health()
+    k, cause = _cycles_until_a_cause(_lagging_rig("h-lag3", lambda n: frozenset({1 + n % 2})))
     assert cause is not None and cause.kind is CauseKind.ENABLE_FAILED, cause
     assert k == 1000, k  # enable_timeout: 1 s of 1 ms cycles
     assert re.fullmatch(r"node [12], enable: OPERATION ENABLED, but its TPDO1 of the cycle "
