@@ -525,9 +525,8 @@ def test_a_missing_tpdo1_is_bridged_and_counted(mode: str) -> None:
 def test_bridged_runs_are_no_sensor_fault(estimator: str) -> None:
     """Healthy sensors, TPDO1s lost now and then while the gimbal moves (a loaded bus): the
     FTC must keep every estimate at the healthy sensor (gamma 1, offset 0: nothing injected).
-    Bridging on the observer's position put its model error (0.8 mrad on the emulated
-    gimbal) into the readings for the bridged cycles, a jump there and back that the
-    kinematic estimator took for a fault (gamma 0.97, offset -7 mrad, the service bench)."""
+    Bridging on the observer's position put its model error into the readings for the
+    bridged cycles, a jump there and back that the kinematic estimator took for a fault."""
     sc = _sc(duration=3.0, controller={"mode": "lpv-ftc"}, ftc={"estimator": estimator},
              goal=[{"at": 1.2, "target": [1.0, 1.0, 0.5], "tilt": 0.1, "arrive": 1.5}])
     hw = _Bench(sc)

@@ -143,10 +143,9 @@ def driver(out: Path) -> None:
             return angle_deg(optical_axis_world(st["q"]), TARGET)
 
         # Reached: a published pose within 0.5 deg by 3.5 s of cycle time after the arrival
-        # (``trace``: the way there). On a loaded host TPDO1s come late and are bridged: when
-        # bridging put the observer's model error into the readings, the FTC took it for
-        # sensor faults, and CI saw 16.6 deg at 3.5 s (63-77 deg at the arrival with four CPU
-        # hogs here; 0.004 deg since, docs/benchmarks.md "The pointing budget").
+        # (``trace``: the way there). On a loaded host TPDO1s come late and are bridged; a
+        # bridge that moves the readings makes the FTC see sensor faults and miss the goal by
+        # degrees (docs/benchmarks.md "The pointing budget").
         if ok:
             _until(lambda: err(states[-1]) < 0.5 or states[-1]["t"] >= t_arrive + 3.5, 10)
         last = states[-1] if states else {}

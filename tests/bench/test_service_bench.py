@@ -336,9 +336,9 @@ def test_bench_service_pointing_vs_lockstep(session: dict[str, Any]) -> None:
     tests/helpers/pointing.py's kinematics, from the first goal's acceptance). Lockstep is the
     worse of the two on this scenario: its hold hunts by about 1 mrad on link 2 (the torque
     quantum against the integrators; the busless sim alike, 0.0056-0.0136 deg with the goals'
-    start), which the real-time run's jitter breaks up. Real time measured 0.23-0.25 x
-    lockstep, 0.6 x is a little over twice that; bridging on the observer's position (the FTC
-    then took the model's error for sensor faults) measured 0.73-1.28 x."""
+    start), which the real-time run's jitter breaks up. 0.6 x is about twice the measured
+    ratio, and a bridge on the observer's position (the FTC takes the model's error for
+    sensor faults) fails it (docs/benchmarks.md "The pointing budget")."""
     _need(session, "pointing")
     pt = session["pointing"]
     if "error" in pt:
